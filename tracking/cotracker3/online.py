@@ -1,0 +1,143 @@
+"""CoTracker3 online model: 16-frame windows advancing by 8, state carried between calls."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from tracking.cotracker3.model import CoTracker3Base
+
+
+@dataclass
+class _FeatureCache:
+    """Normalised features of the real frames seen by the previous call, by absolute index."""
+
+    start: int = 0
+    frames: Tensor | None = None  # (B, k, 3, H, W) in [-1, 1], compared bit for bit on reuse
+    fmaps: Tensor | None = None  # (B, k, C, H/4, W/4)
+
+    def lookup(self, index: int, frame: Tensor) -> Tensor | None:
+        if self.frames is None or self.fmaps is None:
+            return None
+        j = index - self.start
+        if 0 <= j < self.frames.shape[1] and torch.equal(self.frames[:, j], frame):
+            return self.fmaps[:, j]
+        return None
+
+
+@dataclass
+class OnlineState:
+    """What the online model carries from one window to the next."""
+
+    ind: int = 0  # absolute index of the current window's first frame
+    support: list[Tensor] | None = None  # accumulated query support patches per level
+    coords: Tensor | None = None  # (B, L, N, 2) history in input pixels
+    vis: Tensor | None = None  # (B, L, N) logits
+    conf: Tensor | None = None  # (B, L, N) logits
+    cache: _FeatureCache = field(default_factory=_FeatureCache)
+
+
+class CoTracker3Online(CoTracker3Base):
+    """Causal sliding-window tracker (``scaled_online.pth``, window_len 16, step 8).
+
+    Call :meth:`init_video_online_processing`, then ``forward`` with frames
+    ``[ind, ind + 16)`` each time 8 new frames have arrived (``ind`` = ``state.ind``).
+    With ``cache_features`` the encoder features of frames the previous window already
+    encoded are reused (only when the frame is bit-identical); outputs change at float32
+    rounding level only.
+    """
+
+    def __init__(self, window_len: int = 16, cache_features: bool = False, **kwargs: int) -> None:
+        super().__init__(window_len=window_len, **kwargs)
+        self.step = window_len // 2
+        self.cache_features = cache_features
+        self.state = OnlineState()
+
+    def init_video_online_processing(self) -> None:
+        """Forget every track and cached feature: start a new video."""
+        self.state = OnlineState()
+
+    def _encode_window(self, video: Tensor, T: int) -> Tensor:
+        """Features of the chunk padded to the window length by repeating its last frame."""
+        S = self.window_len
+        if not self.cache_features:
+            padded = torch.cat([video, video[:, -1:].expand(-1, S - T, -1, -1, -1)], dim=1)
+            return self.encode(padded)
+        cache = self.state.cache
+        found = [cache.lookup(self.state.ind + j, video[:, j]) for j in range(T)]
+        missing = [j for j, f in enumerate(found) if f is None]
+        if missing:
+            fresh = self.encode(video[:, missing])
+            for k, j in enumerate(missing):
+                found[j] = fresh[:, k]
+        fmaps = torch.stack([f for f in found if f is not None], dim=1)
+        self.state.cache = _FeatureCache(self.state.ind, video, fmaps)
+        return torch.cat([fmaps, fmaps[:, -1:].expand(-1, S - T, -1, -1, -1)], dim=1)
+
+    def forward(
+        self, video: Tensor, queries: Tensor, iters: int = 4
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Process one chunk (B, T<=16, 3, H, W) RGB 0..255 of frames starting at ``state.ind``.
+
+        queries (B, N, 3) rows (t, x, y) in input pixels, the same tensor on every call.
+        Returns the whole history so far: coords (B, L, N, 2) px, vis and conf (B, L, N)
+        probabilities, where L = ind + T; frames before ``ind`` are final.
+        """
+        self.check_input(video)
+        st = self.state
+        S, step = self.window_len, self.step
+        B, T = video.shape[:2]
+        N = queries.shape[1]
+        if T > S:
+            raise ValueError(f"online chunk has {T} frames, at most {S} allowed")
+        if st.coords is not None and T <= step:
+            raise ValueError(f"after the first window a chunk needs more than {step} frames")
+        device = video.device
+
+        pyramid = self.pyramid(self._encode_window(2 * (video / 255.0) - 1.0, T))
+        frames = queries[..., 0].long()
+        xy = queries[..., 1:3] / self.stride
+
+        # Each query's support patch is captured once, from the first window holding its frame
+        # as a new frame; later queries stay zero until then.
+        left = 0 if st.ind == 0 else st.ind + step
+        captured = ((frames >= left) & (frames < st.ind + S))[:, :, None, None]
+        support = self.support_pyramid(pyramid, frames - st.ind, xy)
+        if st.support is None:
+            st.support = [torch.zeros_like(s) for s in support]
+        st.support = [acc + s * captured for acc, s in zip(st.support, support, strict=True)]
+        active = (frames < st.ind + S)[:, :, None, None]
+        window_support = [s * active for s in st.support]
+
+        coords = xy[:, None].expand(B, S, N, 2).float()
+        vis = torch.zeros(B, S, N, device=device)
+        conf = torch.zeros(B, S, N, device=device)
+        if st.coords is None or st.vis is None or st.conf is None:
+            hist_coords = torch.zeros(B, T, N, 2, device=device)
+            hist_vis = torch.zeros(B, T, N, device=device)
+            hist_conf = torch.zeros(B, T, N, device=device)
+        else:
+            grow = min(step, T - step)
+            hist_coords = torch.cat([st.coords, st.coords.new_zeros(B, grow, N, 2)], dim=1)
+            hist_vis = torch.cat([st.vis, st.vis.new_zeros(B, grow, N)], dim=1)
+            hist_conf = torch.cat([st.conf, st.conf.new_zeros(B, grow, N)], dim=1)
+            overlap = S - step
+            carry = (frames < st.ind + overlap)[:, None, :]
+
+            def previous(h: Tensor) -> Tensor:
+                prev = h[:, st.ind : st.ind + overlap]
+                return torch.cat([prev, prev[:, -1:].expand(-1, step, *prev.shape[2:])], dim=1)
+
+            coords = torch.where(carry[..., None], previous(hist_coords) / self.stride, coords)
+            vis = torch.where(carry, previous(hist_vis), vis)
+            conf = torch.where(carry, previous(hist_conf), conf)
+
+        coords, vis, conf = self.refine(pyramid, window_support, coords, vis, conf, iters)
+        hist_coords[:, st.ind : st.ind + S] = coords[:, :T] * float(self.stride)
+        hist_vis[:, st.ind : st.ind + S] = vis[:, :T]
+        hist_conf[:, st.ind : st.ind + S] = conf[:, :T]
+        st.coords, st.vis, st.conf = hist_coords, hist_vis, hist_conf
+        st.ind += step
+        return hist_coords, torch.sigmoid(hist_vis), torch.sigmoid(hist_conf)
