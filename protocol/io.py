@@ -1,0 +1,75 @@
+"""Load and save pydantic models as YAML or JSON, with errors that name the field path."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import TypeVar
+
+import yaml
+from pydantic import BaseModel, ValidationError
+
+from protocol.errors import ConfigError
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def describe_validation_error(err: ValidationError, source: str) -> str:
+    """One line per problem: `source: field.path: reason`."""
+    lines = []
+    for problem in err.errors():
+        where = ".".join(str(part) for part in problem["loc"]) or "<root>"
+        lines.append(f"{source}: {where}: {problem['msg']}")
+    return "\n".join(lines)
+
+
+def model_from_mapping(model: type[M], data: object, source: str) -> M:
+    """Validate plain data into `model`, raising ConfigError naming `source` and the field path."""
+    try:
+        return model.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(describe_validation_error(err, source)) from None
+
+
+def load_model(model: type[M], path: str | os.PathLike[str]) -> M:
+    """Read a YAML (or JSON) file into `model`; a missing or malformed file raises ConfigError."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: file not found") from None
+    try:
+        data = yaml.safe_load(text) if path.suffix.lower() != ".json" else json.loads(text)
+    except (yaml.YAMLError, json.JSONDecodeError) as err:
+        raise ConfigError(f"{path}: not valid YAML/JSON: {err}".replace("\n", " ")) from None
+    if data is None:
+        data = {}
+    return model_from_mapping(model, data, str(path))
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
+    """Write text to `path` via a temporary file and rename, so a crash never leaves half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_model(model: BaseModel, path: str | os.PathLike[str]) -> None:
+    """Save `model` as YAML (or JSON for a .json path), atomically."""
+    path = Path(path)
+    data = model.model_dump(mode="json")
+    if path.suffix.lower() == ".json":
+        atomic_write_text(path, json.dumps(data, indent=2) + "\n")
+    else:
+        atomic_write_text(path, yaml.safe_dump(data, sort_keys=False))

@@ -1,0 +1,146 @@
+"""The experiment plan: phantoms x stages x velocities x repetitions, plus the point-density sweep."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from protocol.poses import PoseSetSpec
+from protocol.trajectory import Stage, TrajectorySpec
+
+Phantom = Literal["tissue", "print3d"]
+
+
+class VirtualMask(BaseModel):
+    """A virtual mask hiding the target's boundary: a band of `border_px` around the template is blacked out."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    enabled: bool = True
+    border_px: int = Field(default=20, ge=0)
+
+
+class DensitySweep(BaseModel):
+    """Query-grid sizes from 1x1 up to n x n at one velocity."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    enabled: bool = True
+    grid_sizes: list[int] = Field(default_factory=lambda: list(range(1, 11)))
+    velocity_mm_s: float = Field(default=50.0, gt=0)
+    stage: Stage = "xyz"
+    phantom: Phantom = "tissue"
+
+    @field_validator("grid_sizes")
+    @classmethod
+    def _positive(cls, v: list[int]) -> list[int]:
+        if not v or any(n < 1 or n > 20 for n in v):
+            raise ValueError("grid sizes must be between 1 and 20")
+        return v
+
+
+class RunSpec(BaseModel):
+    """One trajectory run of the plan."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    run_id: str
+    phantom: Phantom
+    trajectory: TrajectorySpec
+    repetition: int
+    grid_size: int
+    template_px: int
+    group: Literal["protocol", "density"] = "protocol"
+
+
+class ExperimentPlan(BaseModel):
+    """Everything `stereotap run` executes, validated before any motion."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    phantoms: list[Phantom] = Field(default_factory=lambda: ["tissue", "print3d"], min_length=1)
+    stages: list[Stage] = Field(default_factory=lambda: ["z", "xy", "xyz"], min_length=1)
+    velocities_mm_s: list[float] = Field(
+        default_factory=lambda: [10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0], min_length=1
+    )
+    repetitions: int = Field(default=3, ge=1, le=20)
+    duration_s: float = Field(default=30.0, gt=0, le=600)
+    box_mm: tuple[float, float, float] = (30.0, 30.0, 30.0)
+    max_accel_mm_s2: float = Field(default=2000.0, gt=0)
+    grid_size: int = Field(default=3, ge=1, le=20)
+    template_px: int = Field(default=100, ge=4, le=1000)
+    mask: VirtualMask = Field(default_factory=VirtualMask)
+    density_sweep: DensitySweep = Field(default_factory=DensitySweep)
+    settle_s: float = Field(default=0.5, ge=0)
+    seed: int = 0
+    calibration: PoseSetSpec = Field(default_factory=PoseSetSpec)
+
+    @field_validator("velocities_mm_s")
+    @classmethod
+    def _velocities(cls, v: list[float]) -> list[float]:
+        if any(x <= 0 for x in v):
+            raise ValueError("velocities must be positive")
+        return v
+
+    @model_validator(mode="after")
+    def _unique(self) -> ExperimentPlan:
+        if len(set(self.stages)) != len(self.stages) or len(set(self.phantoms)) != len(
+            self.phantoms
+        ):
+            raise ValueError("stages and phantoms must not repeat")
+        return self
+
+    def trajectory_spec(
+        self,
+        stage: Stage,
+        velocity_mm_s: float,
+        repetition: int,
+        centre_mm: tuple[float, float, float],
+    ) -> TrajectorySpec:
+        """The trajectory of one cell; three repetitions give three distinct seeds."""
+        seed = self.seed * 100_000 + round(velocity_mm_s * 10) * 10 + repetition
+        return TrajectorySpec(
+            stage=stage,
+            speed_mm_s=velocity_mm_s,
+            duration_s=self.duration_s,
+            box_mm=self.box_mm,
+            centre_mm=centre_mm,
+            max_accel_mm_s2=self.max_accel_mm_s2,
+            seed=seed,
+        )
+
+    def runs(self, centre_mm: tuple[float, float, float]) -> list[RunSpec]:
+        """Expand the plan into runs, protocol first, then the density sweep."""
+        out: list[RunSpec] = []
+        for phantom in self.phantoms:
+            for stage in self.stages:
+                for v in self.velocities_mm_s:
+                    for rep in range(self.repetitions):
+                        out.append(
+                            RunSpec(
+                                run_id=f"{phantom}-{stage}-v{v:g}-r{rep}",
+                                phantom=phantom,
+                                trajectory=self.trajectory_spec(stage, v, rep, centre_mm),
+                                repetition=rep,
+                                grid_size=self.grid_size,
+                                template_px=self.template_px,
+                            )
+                        )
+        sweep = self.density_sweep
+        if sweep.enabled:
+            for n in sweep.grid_sizes:
+                out.append(
+                    RunSpec(
+                        run_id=f"{sweep.phantom}-{sweep.stage}-v{sweep.velocity_mm_s:g}-n{n}",
+                        phantom=sweep.phantom,
+                        trajectory=self.trajectory_spec(
+                            sweep.stage, sweep.velocity_mm_s, 0, centre_mm
+                        ),
+                        repetition=0,
+                        grid_size=n,
+                        template_px=self.template_px,
+                        group="density",
+                    )
+                )
+        return out

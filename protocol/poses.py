@@ -1,0 +1,62 @@
+"""The camera-to-robot calibration pose set: a grid in a volume, in travel-minimizing order."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class PoseSetSpec(BaseModel):
+    """A grid of positions (robot base frame, mm) for the checkerboard to visit."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    centre_mm: tuple[float, float, float] = (400.0, 0.0, 300.0)
+    size_mm: tuple[float, float, float] = (40.0, 40.0, 40.0)
+    counts: tuple[int, int, int] = (5, 5, 5)
+    held_out_fraction: float = Field(default=0.2, ge=0.0, lt=1.0)
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class PoseSet:
+    """Positions in visiting order, with the indices used to fit and those kept back to test the fit."""
+
+    positions_mm: np.ndarray
+    train: np.ndarray
+    held_out: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.positions_mm)
+
+    @property
+    def travel_mm(self) -> float:
+        """Total straight-line travel visiting the positions in order."""
+        return float(np.linalg.norm(np.diff(self.positions_mm, axis=0), axis=1).sum())
+
+
+def grid_positions(spec: PoseSetSpec) -> np.ndarray:
+    """The grid in serpentine order: x sweeps back and forth, then y, then z, so each step is one cell."""
+    axes = [
+        np.linspace(c - s / 2, c + s / 2, n) if n > 1 else np.array([c])
+        for c, s, n in zip(spec.centre_mm, spec.size_mm, spec.counts, strict=True)
+    ]
+    out = []
+    for iz, z in enumerate(axes[2]):
+        ys = axes[1] if iz % 2 == 0 else axes[1][::-1]
+        for iy, y in enumerate(ys):
+            xs = axes[0] if (iz * len(ys) + iy) % 2 == 0 else axes[0][::-1]
+            out.extend((x, y, z) for x in xs)
+    return np.asarray(out, dtype=float)
+
+
+def make_pose_set(spec: PoseSetSpec) -> PoseSet:
+    """Build the pose set with a seeded random train/held-out split."""
+    positions = grid_positions(spec)
+    rng = np.random.default_rng(spec.seed)
+    n_held = round(spec.held_out_fraction * len(positions))
+    held = np.sort(rng.choice(len(positions), size=n_held, replace=False))
+    train = np.setdiff1d(np.arange(len(positions)), held)
+    return PoseSet(positions, train, held)

@@ -1,0 +1,171 @@
+"""The rig config: which robot, which cameras, which tracker, and the safety limits, from one YAML file."""
+
+from __future__ import annotations
+
+import os
+import stat
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
+
+from protocol.errors import ConfigError
+
+RigKind = Literal["mock", "abb", "ur", "ur-mock"]
+
+
+class StrictModel(BaseModel):
+    """Base for config models: unknown fields are errors, values are validated on assignment."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class Credentials(StrictModel):
+    """RWS login. The password comes from an environment variable or a 0600 file, never from the YAML."""
+
+    username: str = "Default User"
+    password_env: str | None = "STEREOTAP_RWS_PASSWORD"
+    password_file: Path | None = None
+    default_password: SecretStr = Field(
+        default=SecretStr("robotics"), description="used when neither env nor file gives one"
+    )
+
+    def resolve_password(self) -> SecretStr:
+        """The password from the env variable, else the 0600 file, else the controller default."""
+        if self.password_env and os.environ.get(self.password_env):
+            return SecretStr(os.environ[self.password_env])
+        if self.password_file is not None:
+            path = self.password_file.expanduser()
+            try:
+                mode = path.stat().st_mode
+            except FileNotFoundError:
+                raise ConfigError(f"credentials.password_file: {path} does not exist") from None
+            if mode & (stat.S_IRWXG | stat.S_IRWXO):
+                raise ConfigError(
+                    f"credentials.password_file: {path} must be readable by its owner only (chmod 600)"
+                )
+            return SecretStr(path.read_text(encoding="utf-8").strip())
+        return self.default_password
+
+
+class RobotConfig(StrictModel):
+    """How to reach the controller."""
+
+    host: str = "127.0.0.1"
+    rws_port: int = Field(default=80, ge=1, le=65535)
+    rws_version: Literal[1, 2] = 1
+    egm_port: int = Field(default=6510, ge=1, le=65535)
+    egm_rate_hz: float = Field(default=250.0, gt=0, le=1000)
+    rtde_frequency_hz: float = Field(default=500.0, gt=0, le=1000)
+    task: str = "T_ROB1"
+    mechunit: str = "ROB_1"
+    credentials: Credentials = Field(default_factory=Credentials)
+    connect_timeout_s: float = Field(default=5.0, gt=0)
+    feedback_timeout_s: float = Field(
+        default=0.1, gt=0, description="EGM/RTDE silence that aborts a run"
+    )
+    tool_offset_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+class CameraConfig(StrictModel):
+    """Two V4L2 devices (`pair`) or one device carrying a side-by-side image (`side_by_side`)."""
+
+    mode: Literal["pair", "side_by_side"] = "pair"
+    left_device: str = "/dev/video0"
+    right_device: str | None = "/dev/video2"
+    width: int = Field(default=1920, gt=0)
+    height: int = Field(default=1080, gt=0)
+    fourcc: str = Field(default="MJPG", min_length=4, max_length=4)
+    fps: float = Field(default=30.0, gt=0, le=240)
+    buffer_count: int = Field(default=4, ge=1, le=32)
+    pair_tolerance_s: float | None = Field(
+        default=None, gt=0, description="left/right pairing window; default half a frame period"
+    )
+    first_frame_timeout_s: float = Field(default=3.0, gt=0)
+
+    @model_validator(mode="after")
+    def _check_devices(self) -> CameraConfig:
+        if self.mode == "pair" and not self.right_device:
+            raise ValueError("mode 'pair' needs right_device")
+        return self
+
+    @property
+    def pairing_tolerance_s(self) -> float:
+        """The pairing window in seconds (half a frame period unless set)."""
+        return self.pair_tolerance_s if self.pair_tolerance_s is not None else 0.5 / self.fps
+
+
+class SyncConfig(StrictModel):
+    """The serial sync box (LED flash + timestamped trigger)."""
+
+    port: str = "/dev/ttyACM0"
+    baudrate: int = Field(default=115200, gt=0)
+    period_s: float = Field(default=2.0, gt=0)
+
+
+class TrackingConfig(StrictModel):
+    """Which 2D point trackers feed the 3D tracker, and their settings."""
+
+    backend: Literal["auto", "classical", "cotracker3"] = "auto"
+    online_weights: Path | None = None
+    offline_weights: Path | None = None
+    device: Literal["cpu", "cuda", "auto"] = "auto"
+    grid_size: int = Field(default=3, ge=1, le=20)
+    template_px: int = Field(default=100, ge=4)
+
+
+class SafetyLimits(StrictModel):
+    """The envelope every commanded robot target and streamed sample must stay inside (robot base frame)."""
+
+    workspace_min_mm: tuple[float, float, float] = (250.0, -150.0, 150.0)
+    workspace_max_mm: tuple[float, float, float] = (550.0, 150.0, 500.0)
+    max_speed_mm_s: float = Field(default=250.0, gt=0)
+    max_accel_mm_s2: float = Field(default=2000.0, gt=0)
+
+    @model_validator(mode="after")
+    def _check_box(self) -> SafetyLimits:
+        if any(
+            lo >= hi for lo, hi in zip(self.workspace_min_mm, self.workspace_max_mm, strict=True)
+        ):
+            raise ValueError("workspace_min_mm must be below workspace_max_mm on every axis")
+        return self
+
+    def contains(self, position_mm: np.ndarray, margin_mm: float = 0.0) -> bool:
+        """True when every point (N,3) or (3,) lies inside the box shrunk by `margin_mm`."""
+        p = np.atleast_2d(np.asarray(position_mm, dtype=float))
+        lo = np.asarray(self.workspace_min_mm) + margin_mm
+        hi = np.asarray(self.workspace_max_mm) - margin_mm
+        return bool(np.all((p >= lo) & (p <= hi)))
+
+
+class RigConfig(StrictModel):
+    """One rig: robot, cameras, optional sync box, tracker settings, safety limits and calibration files."""
+
+    rig: RigKind = "mock"
+    robot: RobotConfig = Field(default_factory=RobotConfig)
+    cameras: CameraConfig = Field(default_factory=CameraConfig)
+    sync: SyncConfig | None = None
+    tracking: TrackingConfig = Field(default_factory=TrackingConfig)
+    safety: SafetyLimits = Field(default_factory=SafetyLimits)
+    stereo_calibration: Path | None = Field(
+        default=None, description="OpenCV YAML stereo calibration"
+    )
+    camera_to_robot: Path | None = Field(
+        default=None, description="JSON from `stereotap calibrate`"
+    )
+    home_mm: tuple[float, float, float] = (400.0, 0.0, 300.0)
+    mock_seed: int = 0
+
+    @field_validator("home_mm")
+    @classmethod
+    def _finite(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not all(np.isfinite(v)):
+            raise ValueError("must be finite")
+        return v
+
+    @model_validator(mode="after")
+    def _home_inside(self) -> RigConfig:
+        if not self.safety.contains(np.asarray(self.home_mm)):
+            raise ValueError("home_mm lies outside safety.workspace_min_mm..workspace_max_mm")
+        return self

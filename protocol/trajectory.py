@@ -1,0 +1,271 @@
+"""Randomized constant-speed trajectories inside a box, with bounded acceleration at turns.
+
+A trajectory is a chain of random waypoints inside the box. In 2D and 3D, each corner is
+replaced by a circular fillet of radius v^2 / a_max, so the path speed stays constant and the
+centripetal acceleration stays within the limit. A 1D (Z-only) path cannot turn, so it stops
+and reverses at each waypoint with a trapezoidal speed profile. Every path starts at the box
+centre at rest and ends at rest after exactly `duration_s`.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+Stage = Literal["z", "xy", "xyz"]
+STAGE_AXES: dict[str, tuple[int, ...]] = {"z": (2,), "xy": (0, 1), "xyz": (0, 1, 2)}
+_STAGE_CODE = {"z": 1, "xy": 2, "xyz": 3}
+_DS_MM = 0.02  # arclength resolution of the dense path
+
+
+class TrajectorySpec(BaseModel):
+    """What a randomized trajectory must be: stage, speed, duration, box and seed."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    stage: Stage = "xyz"
+    speed_mm_s: float = Field(default=50.0, gt=0, le=500)
+    duration_s: float = Field(default=30.0, gt=0, le=3600)
+    box_mm: tuple[float, float, float] = (30.0, 30.0, 30.0)
+    centre_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    max_accel_mm_s2: float = Field(default=2000.0, gt=0)
+    seed: int = 0
+
+    @property
+    def axes(self) -> tuple[int, ...]:
+        """Indices of the axes this stage moves."""
+        return STAGE_AXES[self.stage]
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Positions (mm, robot base frame) sampled on a time grid starting at 0 s."""
+
+    t_s: np.ndarray
+    position_mm: np.ndarray
+    cruise: np.ndarray
+    spec: TrajectorySpec | None = None
+
+    @property
+    def duration_s(self) -> float:
+        """Time of the last sample."""
+        return float(self.t_s[-1])
+
+    def position_at(self, t_s: float | np.ndarray) -> np.ndarray:
+        """Linearly interpolated position at time(s) `t_s`, clamped to the ends."""
+        t = np.atleast_1d(np.asarray(t_s, dtype=float))
+        out = np.stack([np.interp(t, self.t_s, self.position_mm[:, k]) for k in range(3)], axis=1)
+        return out[0] if np.ndim(t_s) == 0 else out
+
+    def resample(self, rate_hz: float) -> Trajectory:
+        """The same path on a uniform grid at `rate_hz` (last sample at the end time)."""
+        n = int(np.floor(self.duration_s * rate_hz + 1e-9)) + 1
+        t = np.arange(n) / rate_hz
+        if t[-1] < self.duration_s - 1e-9:
+            t = np.append(t, self.duration_s)
+        cruise = np.interp(t, self.t_s, self.cruise.astype(float)) > 0.5
+        return Trajectory(t, self.position_at(t), cruise, self.spec)
+
+    def velocity_mm_s(self) -> np.ndarray:
+        """Finite-difference velocity (N,3)."""
+        return np.gradient(self.position_mm, self.t_s, axis=0)
+
+    def shifted(self, offset_mm: np.ndarray) -> Trajectory:
+        """The same trajectory translated by `offset_mm`."""
+        return Trajectory(
+            self.t_s, self.position_mm + np.asarray(offset_mm), self.cruise, self.spec
+        )
+
+
+def _waypoints_1d(rng: np.random.Generator, half: float, length_needed: float) -> list[np.ndarray]:
+    points = [np.zeros(1)]
+    total = 0.0
+    min_step = 1.0 * half  # long strokes, so most of a Z run is at cruise speed
+    while total < length_needed:
+        for _ in range(1000):
+            cand = rng.uniform(-half, half, size=1)
+            if abs(cand[0] - points[-1][0]) >= min_step:
+                break
+        total += abs(cand[0] - points[-1][0])
+        points.append(cand)
+    return points
+
+
+def _fillet_tangent(a: np.ndarray, b: np.ndarray, c: np.ndarray, radius: float) -> float:
+    """Length along each leg that a fillet of `radius` at corner a-b-c takes."""
+    prev, seg = b - a, c - b
+    cos_turn = float(np.clip(prev @ seg / (np.linalg.norm(prev) * np.linalg.norm(seg)), -1.0, 1.0))
+    return float(radius * np.tan(np.arccos(cos_turn) / 2.0))
+
+
+def _waypoints_nd(
+    rng: np.random.Generator, half: np.ndarray, radius: float, length_needed: float
+) -> list[np.ndarray]:
+    """Random waypoints whose corners all admit a fillet of `radius` (backtracks when cornered)."""
+    points = [np.zeros(len(half))]
+    tangents = [0.0]  # leg length each waypoint's fillet takes
+    min_len = 0.4 * float(np.min(2 * half))
+    total, failures = 0.0, 0
+    while total < length_needed:
+        for _ in range(200):
+            cand = rng.uniform(-half, half)
+            seg_len = float(np.linalg.norm(cand - points[-1]))
+            if seg_len < min_len:
+                continue
+            tangent = 0.0
+            if len(points) >= 2:
+                prev_len = float(np.linalg.norm(points[-1] - points[-2]))
+                tangent = _fillet_tangent(points[-2], points[-1], cand, radius)
+                if tangent + tangents[-2] > prev_len or tangent > 0.6 * seg_len:
+                    continue
+            tangents[-1] = tangent
+            points.append(cand)
+            tangents.append(0.0)
+            total += seg_len
+            break
+        else:
+            failures += 1
+            if failures > 500:
+                raise ValueError(
+                    f"cannot fit turns of radius {radius:.1f} mm in the box: "
+                    "lower the speed or raise max_accel_mm_s2"
+                )
+            if len(points) > 2:
+                total -= float(np.linalg.norm(points[-1] - points[-2]))
+                points.pop()
+                tangents.pop()
+                tangents[-1] = 0.0
+    return points
+
+
+def _dense_filleted(points: list[np.ndarray], radius: float) -> np.ndarray:
+    """Dense polyline (spacing about _DS_MM) through the waypoints with filleted corners."""
+    pieces: list[np.ndarray] = []
+    start = points[0]
+    for k in range(1, len(points)):
+        corner = points[k]
+        if k == len(points) - 1:
+            end_line = corner
+            arc = None
+        else:
+            u1 = corner - points[k - 1]
+            u1 /= np.linalg.norm(u1)
+            u2 = points[k + 1] - corner
+            u2 /= np.linalg.norm(u2)
+            turn = float(np.arccos(np.clip(u1 @ u2, -1.0, 1.0)))
+            if turn < 1e-6 or turn > np.pi - 1e-6 or radius <= 0.0:
+                end_line, arc = corner, None  # straight on, or a cusp where the path stops
+            else:
+                tangent = radius * np.tan(turn / 2.0)
+                end_line = corner - u1 * tangent
+                normal = u2 - (u1 @ u2) * u1
+                normal /= np.linalg.norm(normal)
+                centre = end_line + normal * radius
+                n_arc = max(int(np.ceil(radius * turn / _DS_MM)), 2)
+                phi = np.linspace(0.0, turn, n_arc + 1)[1:]
+                arc = (
+                    centre
+                    - np.outer(np.cos(phi), normal) * radius
+                    + np.outer(np.sin(phi), u1) * radius
+                )
+        seg_len = float(np.linalg.norm(end_line - start))
+        n_line = max(int(np.ceil(seg_len / _DS_MM)), 1)
+        frac = np.linspace(0.0, 1.0, n_line + 1)[:, None]
+        line = start + frac * (end_line - start)
+        pieces.append(line if not pieces else line[1:])
+        if arc is not None:
+            pieces.append(arc)
+            start = arc[-1]
+        else:
+            start = end_line
+    return np.concatenate(pieces, axis=0)
+
+
+def _speed_limit(s: np.ndarray, stops: np.ndarray, v: float, a: float) -> np.ndarray:
+    """Speed along arclength with rest at each stop and trapezoidal ramps at `a`."""
+    idx = np.searchsorted(stops, s, side="right")
+    prev_stop = stops[np.clip(idx - 1, 0, len(stops) - 1)]
+    next_stop = stops[np.clip(idx, 0, len(stops) - 1)]
+    next_stop = np.where(idx >= len(stops), s, next_stop)
+    up = np.sqrt(2.0 * a * np.maximum(s - prev_stop, 0.0))
+    down = np.sqrt(2.0 * a * np.maximum(next_stop - s, 0.0))
+    return np.minimum(v, np.minimum(up, down))
+
+
+def _time_along(s: np.ndarray, speed: np.ndarray) -> np.ndarray:
+    mean_v = 0.5 * (speed[1:] + speed[:-1])
+    dt = np.diff(s) / np.maximum(mean_v, 1e-12)
+    return np.concatenate([[0.0], np.cumsum(dt)])
+
+
+def generate_trajectory(spec: TrajectorySpec, rate_hz: float = 250.0) -> Trajectory:
+    """A randomized trajectory for `spec`, sampled at `rate_hz`; same spec, same path."""
+    rng = np.random.default_rng(np.random.SeedSequence([spec.seed, _STAGE_CODE[spec.stage]]))
+    axes = spec.axes
+    half = np.asarray(spec.box_mm, dtype=float)[list(axes)] / 2.0
+    v, a = spec.speed_mm_s, spec.max_accel_mm_s2
+    length_needed = v * spec.duration_s * 2.0 + 4 * float(np.max(half))
+    radius = v * v / (0.9 * a)  # centripetal acceleration at a fillet: 0.9 a_max
+    if len(axes) == 1:
+        points = _waypoints_1d(rng, float(half[0]), length_needed)
+        dense = _dense_filleted(points, radius)
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+        waypoint_s = np.cumsum(
+            [0.0] + [abs(float(p[0] - q[0])) for q, p in itertools.pairwise(points)]
+        )
+        directions = np.sign(np.diff([p[0] for p in points]))
+        reversals = [
+            waypoint_s[k] for k in range(1, len(points) - 1) if directions[k - 1] != directions[k]
+        ]
+        cusps = np.asarray(reversals)
+    else:
+        points = _waypoints_nd(rng, half, radius, length_needed)
+        dense = _dense_filleted(points, radius)
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+        cusps = np.zeros(0)
+
+    # Tangential ramps in 2D/3D leave room for the centripetal part: |a| <= sqrt(0.4^2 + 0.9^2) a_max.
+    a_ramp = a if len(axes) == 1 else 0.4 * a
+
+    def end_time(s_end: float) -> float:
+        keep = s < s_end
+        s_cut = np.append(s[keep], s_end)
+        stops = np.concatenate([[0.0], cusps[cusps < s_end], [s_end]])
+        return float(_time_along(s_cut, _speed_limit(s_cut, stops, v, a_ramp))[-1])
+
+    lo, hi = 0.0, float(s[-1])
+    if end_time(hi) < spec.duration_s:
+        raise ValueError("internal: generated path too short for the duration")
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if end_time(mid) < spec.duration_s else (lo, mid)
+    s_end = 0.5 * (lo + hi)
+    keep = s < s_end
+    s_cut = np.append(s[keep], s_end)
+    local = np.vstack(
+        [dense[keep], [np.interp(s_end, s, dense[:, k]) for k in range(dense.shape[1])]]
+    )
+    stops = np.concatenate([[0.0], cusps[cusps < s_end], [s_end]])
+    speed = _speed_limit(s_cut, stops, v, a_ramp)
+    t_dense = _time_along(s_cut, speed)
+    t_dense *= spec.duration_s / t_dense[-1]  # remove the bisection's last nanoseconds
+
+    n = int(np.floor(spec.duration_s * rate_hz + 1e-9)) + 1
+    t = np.arange(n) / rate_hz
+    if t[-1] < spec.duration_s - 1e-9:
+        t = np.append(t, spec.duration_s)
+    s_t = np.interp(t, t_dense, s_cut)
+    position = np.tile(np.asarray(spec.centre_mm, dtype=float), (len(t), 1))
+    for j, axis in enumerate(axes):
+        position[:, axis] += np.interp(s_t, s_cut, local[:, j])
+    cruise = np.interp(s_t, s_cut, speed) >= 0.999 * v
+    return Trajectory(t, position, cruise, spec)
+
+
+def trajectory_seeds(base_seed: int, repetitions: int) -> list[int]:
+    """Distinct seeds for the repetitions of one (stage, velocity) cell."""
+    return [base_seed * 1000 + k for k in range(repetitions)]
