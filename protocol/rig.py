@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, m
 from protocol.errors import ConfigError
 
 RigKind = Literal["mock", "abb", "ur", "ur-mock"]
+FACTORY_PASSWORD = "robotics"  # ABB's documented default for "Default User"
 
 
 class StrictModel(BaseModel):
@@ -27,8 +28,8 @@ class Credentials(StrictModel):
     username: str = "Default User"
     password_env: str | None = "STEREOTAP_RWS_PASSWORD"
     password_file: Path | None = None
-    default_password: SecretStr = Field(
-        default=SecretStr("robotics"), description="used when neither env nor file gives one"
+    use_factory_default: bool = Field(
+        default=True, description="fall back to the controller's factory password when none is set"
     )
 
     def resolve_password(self) -> SecretStr:
@@ -46,7 +47,12 @@ class Credentials(StrictModel):
                     f"credentials.password_file: {path} must be readable by its owner only (chmod 600)"
                 )
             return SecretStr(path.read_text(encoding="utf-8").strip())
-        return self.default_password
+        if self.use_factory_default:
+            return SecretStr(FACTORY_PASSWORD)
+        raise ConfigError(
+            "credentials: no password: set the environment variable "
+            f"{self.password_env or '(password_env)'} or credentials.password_file"
+        )
 
 
 class RobotConfig(StrictModel):

@@ -202,6 +202,17 @@ def _time_along(s: np.ndarray, speed: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(dt)])
 
 
+def _arclength_at(
+    t: np.ndarray, t_grid: np.ndarray, s_grid: np.ndarray, v_grid: np.ndarray
+) -> np.ndarray:
+    """Arclength at times `t`, with constant acceleration inside each grid cell (exact on ramps)."""
+    i = np.clip(np.searchsorted(t_grid, t, side="right") - 1, 0, len(t_grid) - 2)
+    tau = np.clip(t - t_grid[i], 0.0, None)
+    dt = np.maximum(t_grid[i + 1] - t_grid[i], 1e-15)
+    acc = (v_grid[i + 1] - v_grid[i]) / dt
+    return np.minimum(s_grid[i] + v_grid[i] * tau + 0.5 * acc * tau**2, s_grid[i + 1])
+
+
 def generate_trajectory(spec: TrajectorySpec, rate_hz: float = 250.0) -> Trajectory:
     """A randomized trajectory for `spec`, sampled at `rate_hz`; same spec, same path."""
     rng = np.random.default_rng(np.random.SeedSequence([spec.seed, _STAGE_CODE[spec.stage]]))
@@ -209,7 +220,8 @@ def generate_trajectory(spec: TrajectorySpec, rate_hz: float = 250.0) -> Traject
     half = np.asarray(spec.box_mm, dtype=float)[list(axes)] / 2.0
     v, a = spec.speed_mm_s, spec.max_accel_mm_s2
     length_needed = v * spec.duration_s * 2.0 + 4 * float(np.max(half))
-    radius = v * v / (0.9 * a)  # centripetal acceleration at a fillet: 0.9 a_max
+    # Centripetal acceleration at a fillet: at most 0.9 a_max; at least 2 mm radius so a corner stays a curve.
+    radius = max(v * v / (0.9 * a), 2.0)
     if len(axes) == 1:
         points = _waypoints_1d(rng, float(half[0]), length_needed)
         dense = _dense_filleted(points, radius)
@@ -258,7 +270,7 @@ def generate_trajectory(spec: TrajectorySpec, rate_hz: float = 250.0) -> Traject
     t = np.arange(n) / rate_hz
     if t[-1] < spec.duration_s - 1e-9:
         t = np.append(t, spec.duration_s)
-    s_t = np.interp(t, t_dense, s_cut)
+    s_t = _arclength_at(t, t_dense, s_cut, speed)
     position = np.tile(np.asarray(spec.centre_mm, dtype=float), (len(t), 1))
     for j, axis in enumerate(axes):
         position[:, axis] += np.interp(s_t, s_cut, local[:, j])

@@ -17,6 +17,18 @@ import numpy as np
 from protocol.calibration import StereoCalibration
 
 Side = Literal["left", "right"]
+# Iterate the distortion inverse to far below a millipixel (OpenCV's default stops after 5 steps).
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+
+
+def _undistort(
+    pts: np.ndarray, K: np.ndarray, D: np.ndarray, R: np.ndarray, P: np.ndarray
+) -> np.ndarray:
+    """cv2.undistortPoints with tight iteration criteria (OpenCV 4: undistortPointsIter; 5: criteria=)."""
+    iterative = getattr(cv2, "undistortPointsIter", None)
+    if iterative is not None:
+        return iterative(pts, K, D, R, P, _UNDISTORT_CRITERIA)
+    return cv2.undistortPoints(pts, K, D, R=R, P=P, criteria=_UNDISTORT_CRITERIA)
 
 
 def _as_points(points: np.ndarray, dims: int) -> np.ndarray:
@@ -76,7 +88,7 @@ class StereoGeometry:
         """Raw (distorted) pixel coordinates -> rectified pixel coordinates."""
         K, D, Rr, P = self._side(side)
         pts = _as_points(points_px, 2).reshape(-1, 1, 2)
-        return cv2.undistortPoints(pts, K, D, R=Rr, P=P).reshape(-1, 2)
+        return _undistort(pts, K, D, Rr, P).reshape(-1, 2)
 
     def unrectify_points(self, points_rect_px: np.ndarray, side: Side = "left") -> np.ndarray:
         """Rectified pixel coordinates -> raw (distorted) pixel coordinates."""

@@ -1,0 +1,97 @@
+"""Properties of the randomized trajectory generator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from protocol.trajectory import STAGE_AXES, TrajectorySpec, generate_trajectory, trajectory_seeds
+
+CENTRE = (400.0, 0.0, 300.0)
+
+
+def _eroded(mask: np.ndarray, n: int) -> np.ndarray:
+    """Samples that are in the mask along with their n neighbours on each side."""
+    out = mask.copy()
+    for k in range(1, n + 1):
+        out[k:] &= mask[:-k]
+        out[:-k] &= mask[k:]
+    return out
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    stage=st.sampled_from(["z", "xy", "xyz"]),
+    speed=st.sampled_from([10.0, 30.0, 50.0, 80.0]),
+    seed=st.integers(0, 10_000),
+)
+def test_inside_box_constant_speed_and_bounded_acceleration(
+    stage: str, speed: float, seed: int
+) -> None:
+    spec = TrajectorySpec(
+        stage=stage, speed_mm_s=speed, duration_s=8.0, centre_mm=CENTRE, seed=seed
+    )
+    traj = generate_trajectory(spec, rate_hz=250.0)
+    lo = np.asarray(CENTRE) - np.asarray(spec.box_mm) / 2
+    hi = np.asarray(CENTRE) + np.asarray(spec.box_mm) / 2
+    assert np.all(traj.position_mm >= lo - 1e-9) and np.all(traj.position_mm <= hi + 1e-9)
+
+    still = [a for a in range(3) if a not in STAGE_AXES[stage]]
+    assert np.all(traj.position_mm[:, still] == np.asarray(CENTRE)[still])
+
+    speed_now = np.linalg.norm(traj.velocity_mm_s(), axis=1)
+    cruise = _eroded(traj.cruise, 2)
+    assert cruise.mean() > 0.5
+    assert np.allclose(speed_now[cruise], speed, rtol=0.02)
+    assert speed_now.max() < speed * 1.02
+
+    # Acceleration from a smoothed second difference stays within the limit (10 % for sampling).
+    acc = np.linalg.norm(np.diff(traj.position_mm, 2, axis=0), axis=1) * 250.0**2
+    assert np.percentile(acc, 99.5) < 1.1 * spec.max_accel_mm_s2
+
+    assert traj.duration_s == pytest.approx(8.0)
+    assert np.allclose(traj.position_mm[0], CENTRE)
+    # Starts and ends at rest: the first and last steps are no longer than accelerating from 0 allows.
+    dt = 1 / 250.0
+    steps = np.linalg.norm(np.diff(traj.position_mm, axis=0), axis=1)
+    assert steps[0] <= 0.5 * spec.max_accel_mm_s2 * dt**2 * 1.05 + 1e-9
+    assert steps[-1] <= 0.5 * spec.max_accel_mm_s2 * dt**2 * 1.05 + 1e-6
+
+
+def test_same_seed_same_path_and_different_seeds_differ() -> None:
+    a = generate_trajectory(TrajectorySpec(stage="xyz", speed_mm_s=40, duration_s=5, seed=3))
+    b = generate_trajectory(TrajectorySpec(stage="xyz", speed_mm_s=40, duration_s=5, seed=3))
+    c = generate_trajectory(TrajectorySpec(stage="xyz", speed_mm_s=40, duration_s=5, seed=4))
+    assert np.array_equal(a.position_mm, b.position_mm)
+    assert np.abs(a.position_mm - c.position_mm).max() > 5.0
+
+
+def test_three_repetitions_are_unique() -> None:
+    seeds = trajectory_seeds(7, 3)
+    paths = [
+        generate_trajectory(
+            TrajectorySpec(stage="xy", speed_mm_s=20, duration_s=4, seed=s)
+        ).position_mm
+        for s in seeds
+    ]
+    assert len(set(seeds)) == 3
+    for i in range(3):
+        for j in range(i + 1, 3):
+            assert np.abs(paths[i] - paths[j]).max() > 5.0
+
+
+def test_sampling_at_any_rate_gives_the_same_path() -> None:
+    spec = TrajectorySpec(stage="xyz", speed_mm_s=60, duration_s=3, seed=1)
+    fine = generate_trajectory(spec, rate_hz=1000.0)
+    coarse = generate_trajectory(spec, rate_hz=30.0)
+    assert len(coarse.t_s) == 91
+    assert np.abs(fine.position_at(coarse.t_s) - coarse.position_mm).max() < 1e-3
+    assert np.abs(fine.resample(30.0).position_mm - coarse.position_mm).max() < 1e-3
+
+
+def test_impossible_speed_for_the_box_is_a_clear_error() -> None:
+    spec = TrajectorySpec(stage="xy", speed_mm_s=400, box_mm=(5, 5, 5), max_accel_mm_s2=500, seed=0)
+    with pytest.raises(ValueError, match="lower the speed"):
+        generate_trajectory(spec)
