@@ -1,0 +1,213 @@
+"""Pairing left and right frames by timestamp: a pure component shared by real and mock cameras.
+
+Each side's frames arrive in time order. After subtracting a learned constant right-minus-left
+offset, the two heads are paired when they lie within the tolerance (default half a frame
+period); otherwise the older head is dropped and counted. Drops inside one stream are inferred
+from timestamp gaps longer than 1.5 periods, and from sequence gaps where a source numbers frames.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from drivers.cameras.errors import StereoDriftError
+from protocol.records import FrameMeta, StereoFrame
+
+log = logging.getLogger(__name__)
+
+Side = Literal["left", "right"]
+
+
+@dataclass(frozen=True, slots=True)
+class SideFrame:
+    """One image from one eye: its capture timestamp, the device sequence number, the receive time."""
+
+    t_s: float
+    seq: int
+    image: np.ndarray
+    t_receive_s: float = float("nan")
+
+
+@dataclass(slots=True)
+class PairingStats:
+    """What the pairer saw: pairs, unpaired frames per eye, inferred drops and skew (s)."""
+
+    pairs: int = 0
+    unpaired_left: int = 0
+    unpaired_right: int = 0
+    gap_drops_left: int = 0
+    gap_drops_right: int = 0
+    seq_drops_left: int = 0
+    seq_drops_right: int = 0
+    offset_s: float = 0.0
+    skew_mean_s: float = float("nan")
+    skew_std_s: float = float("nan")
+    skew_p95_abs_s: float = float("nan")
+    skew_max_abs_s: float = float("nan")
+
+    def as_dict(self) -> dict[str, float]:
+        """Plain numbers, for logs and manifests."""
+        return {k: float(v) for k, v in asdict(self).items()}
+
+
+@dataclass(slots=True)
+class _SideState:
+    queue: deque[SideFrame] = field(default_factory=deque)
+    last_t_s: float | None = None
+    last_seq: int | None = None
+
+
+class StereoPairer:
+    """Turns two time-ordered frame streams into stereo pairs, with drop and skew statistics."""
+
+    def __init__(
+        self,
+        period_s: float,
+        tolerance_s: float | None = None,
+        learn_pairs: int = 30,
+        max_queue: int = 8,
+        max_consecutive_unpaired: int = 10,
+        use_sequence: bool = True,
+        drift_limit_s: float | None = None,
+    ) -> None:
+        if period_s <= 0:
+            raise ValueError("period_s must be positive")
+        self.period_s = period_s
+        self.tolerance_s = 0.5 * period_s if tolerance_s is None else tolerance_s
+        self.learn_pairs = learn_pairs
+        self.max_queue = max_queue
+        self.max_consecutive_unpaired = max_consecutive_unpaired
+        self.use_sequence = use_sequence
+        self.drift_limit_s = 0.5 * self.tolerance_s if drift_limit_s is None else drift_limit_s
+        self._sides: dict[Side, _SideState] = {"left": _SideState(), "right": _SideState()}
+        self._stats = PairingStats()
+        self._learned: list[float] = []
+        self._skews: list[float] = []
+        self._recent: deque[float] = deque(maxlen=learn_pairs)
+        self._offset_s = 0.0
+        self._consecutive_unpaired = 0
+
+    @property
+    def offset_s(self) -> float:
+        """The right-minus-left offset subtracted before matching."""
+        return self._offset_s
+
+    def push(self, side: Side, frame: SideFrame) -> list[StereoFrame]:
+        """Add one frame; returns the pairs that became final (oldest first)."""
+        state = self._sides[side]
+        if state.last_t_s is not None and frame.t_s < state.last_t_s:
+            raise ValueError(f"{side} timestamps went backwards ({frame.t_s} < {state.last_t_s})")
+        self._count_gaps(side, state, frame)
+        state.queue.append(frame)
+        pairs = self._match()
+        for name, other in self._sides.items():
+            while len(other.queue) > self.max_queue:
+                other.queue.popleft()  # the other eye is silent: not a drift, just a drop
+                self._unpaired(name, counts_as_drift=False)
+        return pairs
+
+    def stats(self) -> PairingStats:
+        """A snapshot of the statistics."""
+        s = PairingStats(**asdict(self._stats))
+        s.offset_s = self._offset_s
+        if self._skews:
+            skew = np.asarray(self._skews)
+            s.skew_mean_s = float(skew.mean())
+            s.skew_std_s = float(skew.std())
+            s.skew_p95_abs_s = float(np.percentile(np.abs(skew), 95))
+            s.skew_max_abs_s = float(np.abs(skew).max())
+        return s
+
+    def _count_gaps(self, side: Side, state: _SideState, frame: SideFrame) -> None:
+        if state.last_t_s is not None:
+            gap = frame.t_s - state.last_t_s
+            if gap > 1.5 * self.period_s:
+                missing = max(round(gap / self.period_s) - 1, 1)
+                if side == "left":
+                    self._stats.gap_drops_left += missing
+                else:
+                    self._stats.gap_drops_right += missing
+        if self.use_sequence and state.last_seq is not None and frame.seq > state.last_seq + 1:
+            missing = frame.seq - state.last_seq - 1
+            if side == "left":
+                self._stats.seq_drops_left += missing
+            else:
+                self._stats.seq_drops_right += missing
+        state.last_t_s = frame.t_s
+        state.last_seq = frame.seq
+
+    def _match(self) -> list[StereoFrame]:
+        left, right = self._sides["left"].queue, self._sides["right"].queue
+        out: list[StereoFrame] = []
+        while left and right:
+            lt, rt = left[0].t_s, right[0].t_s - self._offset_s
+            dt = rt - lt
+            if abs(dt) <= self.tolerance_s:
+                if dt > 0 and len(left) > 1 and abs(rt - left[1].t_s) < abs(dt):
+                    left.popleft()
+                    self._unpaired("left")
+                    continue
+                if dt < 0 and len(right) > 1 and abs(right[1].t_s - self._offset_s - lt) < abs(dt):
+                    right.popleft()
+                    self._unpaired("right")
+                    continue
+                out.append(self._emit(left.popleft(), right.popleft()))
+            elif dt > 0:
+                left.popleft()
+                self._unpaired("left")
+            else:
+                right.popleft()
+                self._unpaired("right")
+        return out
+
+    def _emit(self, lf: SideFrame, rf: SideFrame) -> StereoFrame:
+        skew = rf.t_s - lf.t_s
+        self._skews.append(skew)
+        if len(self._learned) < self.learn_pairs:
+            self._learned.append(skew)
+            self._offset_s = float(np.median(self._learned))
+        else:
+            self._check_drift(skew)
+        self._consecutive_unpaired = 0
+        meta = FrameMeta(
+            seq=self._stats.pairs,
+            t_left_s=lf.t_s,
+            t_right_s=rf.t_s,
+            left_seq=lf.seq,
+            right_seq=rf.seq,
+        )
+        self._stats.pairs += 1
+        return StereoFrame(left=lf.image, right=rf.image, meta=meta)
+
+    def _check_drift(self, skew_s: float) -> None:
+        self._recent.append(skew_s - self._offset_s)
+        if len(self._recent) < self._recent.maxlen:
+            return
+        moved = float(np.median(self._recent))
+        if abs(moved) > self.drift_limit_s:
+            raise StereoDriftError(
+                f"left/right skew moved {moved * 1e3:+.1f} ms from the learned offset "
+                f"{self._offset_s * 1e3:.1f} ms (limit {self.drift_limit_s * 1e3:.1f} ms): "
+                "left and right are not in step (sources not genlocked?)"
+            )
+
+    def _unpaired(self, side: Side, counts_as_drift: bool = True) -> None:
+        if side == "left":
+            self._stats.unpaired_left += 1
+        else:
+            self._stats.unpaired_right += 1
+        if not counts_as_drift:
+            return
+        self._consecutive_unpaired += 1
+        if self._consecutive_unpaired >= self.max_consecutive_unpaired:
+            left, right = self._sides["left"], self._sides["right"]
+            raise StereoDriftError(
+                f"{self._consecutive_unpaired} frames in a row found no partner within "
+                f"{self.tolerance_s * 1e3:.1f} ms (last left t={left.last_t_s}, right t={right.last_t_s}, "
+                f"learned offset {self._offset_s * 1e3:.1f} ms): left and right are not in step"
+            )

@@ -1,0 +1,276 @@
+"""Stereo capture from V4L2 grabbers through OpenCV's CAP_V4L2 backend.
+
+One capture thread per device drains its queue as fast as frames come. Each frame is stamped
+with the driver's buffer timestamp (CAP_PROP_POS_MSEC, CLOCK_MONOTONIC for uvcvideo) when it is
+plausible, else with the receive time. OpenCV hides V4L2 sequence numbers and the error flag, so
+drops are inferred from timestamp gaps (see pairing.py). Any other OpenCV source (a video file,
+with `api=cv2.CAP_ANY` and `pace=True`) goes through the same path, which is how it is tested.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+
+from drivers.cameras.errors import (
+    CameraError,
+    DeviceMissingError,
+    FormatNotSupportedError,
+    NoFramesError,
+    StreamEndedError,
+)
+from drivers.cameras.pairing import PairingStats, SideFrame, StereoPairer
+from protocol.records import FrameMeta, StereoFrame
+from protocol.rig import CameraConfig
+
+log = logging.getLogger(__name__)
+
+_MAX_PLAUSIBLE_LATENCY_S = 1.0
+_FAILURES_BEFORE_LOST = 10
+
+
+@dataclass(frozen=True, slots=True)
+class GrabberSettings:
+    """How to open one device; `api` and `pace` exist so video files can stand in for devices."""
+
+    device: str
+    width: int
+    height: int
+    fourcc: str
+    fps: float
+    buffer_count: int = 4
+    api: int = cv2.CAP_V4L2
+    pace: bool = False
+
+
+def _fourcc_str(code: float) -> str:
+    v = int(code)
+    return "".join(chr((v >> (8 * k)) & 0xFF) for k in range(4))
+
+
+def open_capture(settings: GrabberSettings) -> cv2.VideoCapture:
+    """Open and configure a device (FOURCC, size, FPS, buffers), then check what it accepted."""
+    if settings.device.startswith("/dev/") and not os.path.exists(settings.device):
+        raise DeviceMissingError(f"{settings.device}: no such device (unplugged or wrong path?)")
+    cap = cv2.VideoCapture(settings.device, settings.api)
+    if not cap.isOpened():
+        raise DeviceMissingError(
+            f"{settings.device}: cannot open (missing, busy in another program, or no permission)"
+        )
+    v4l2 = settings.api == cv2.CAP_V4L2
+    if v4l2:
+        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*settings.fourcc))
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, settings.width)
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, settings.height)
+        cap.set(cv2.CAP_PROP_FPS, round(settings.fps))
+        cap.set(cv2.CAP_PROP_BUFFERSIZE, settings.buffer_count)
+    got = (
+        int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
+        int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
+        _fourcc_str(cap.get(cv2.CAP_PROP_FOURCC)),
+        float(cap.get(cv2.CAP_PROP_FPS)),
+    )
+    problems = []
+    if got[:2] != (settings.width, settings.height):
+        problems.append(f"size {got[0]}x{got[1]} instead of {settings.width}x{settings.height}")
+    if v4l2 and got[2] != settings.fourcc:
+        problems.append(f"pixel format {got[2]!r} instead of {settings.fourcc!r}")
+    if v4l2 and got[3] > 0 and abs(got[3] - settings.fps) > 0.5:
+        problems.append(f"{got[3]:.2f} fps instead of {settings.fps:.2f}")
+    if problems:
+        cap.release()
+        raise FormatNotSupportedError(
+            f"{settings.device}: device gave "
+            + ", ".join(problems)
+            + " (check v4l2-ctl --list-formats-ext)"
+        )
+    return cap
+
+
+class OpenCVGrabber:
+    """One device drained by its own thread; each frame goes to `on_frame` with its timestamp."""
+
+    def __init__(self, settings: GrabberSettings, on_frame: Callable[[SideFrame], None]) -> None:
+        self.settings = settings
+        self._on_frame = on_frame
+        self._cap = open_capture(settings)
+        self._stop = threading.Event()
+        self.error: BaseException | None = None
+        self.ended = False
+        self.frames = 0
+        self.receive_stamped = 0
+        self._thread = threading.Thread(
+            target=self._run, name=f"grab:{settings.device}", daemon=True
+        )
+
+    def start(self) -> None:
+        """Start the capture thread (streaming begins with the first grab)."""
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the thread and release the device."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5.0)
+        self._cap.release()
+
+    def _stamp(self, t_receive_s: float) -> float:
+        if self.settings.api != cv2.CAP_V4L2:
+            self.receive_stamped += 1
+            return t_receive_s
+        t_driver_s = self._cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+        if 0.0 <= t_receive_s - t_driver_s < _MAX_PLAUSIBLE_LATENCY_S:
+            return t_driver_s
+        self.receive_stamped += 1  # zero, realtime clock or another time base: not comparable
+        return t_receive_s
+
+    def _run(self) -> None:
+        period = 1.0 / self.settings.fps
+        t0 = time.monotonic()
+        failures = 0
+        try:
+            while not self._stop.is_set():
+                if self.settings.pace:
+                    delay = t0 + self.frames * period - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                if not self._cap.grab():
+                    if self.settings.api != cv2.CAP_V4L2:
+                        self.ended = True
+                        return
+                    failures += 1
+                    if failures >= _FAILURES_BEFORE_LOST:
+                        raise CameraError(
+                            f"{self.settings.device}: grab failed {failures} times (unplugged or no signal?)"
+                        )
+                    time.sleep(period)
+                    continue
+                t_receive = time.monotonic()
+                ok, image = self._cap.retrieve()
+                if not ok or image is None:
+                    continue
+                failures = 0
+                self._on_frame(SideFrame(self._stamp(t_receive), self.frames, image, t_receive))
+                self.frames += 1
+        except BaseException as err:  # handed to the reader thread, which raises it
+            self.error = err
+            log.error("%s: capture thread stopped: %s", self.settings.device, err)
+
+
+class V4L2StereoCamera:
+    """Two grabbers paired by timestamp, or one side-by-side grabber split into halves."""
+
+    def __init__(
+        self,
+        config: CameraConfig,
+        api: int = cv2.CAP_V4L2,
+        pace: bool = False,
+        max_pending: int = 8,
+    ) -> None:
+        self.fps = config.fps
+        self._config = config
+        self._out: queue.Queue[StereoFrame] = queue.Queue(maxsize=max_pending)
+        self._lock = threading.Lock()
+        self.consumer_drops = 0
+        self._first_read = True
+        self._pairer = StereoPairer(
+            1.0 / config.fps, config.pairing_tolerance_s, use_sequence=False
+        )
+        self._side_by_side_seq = 0
+
+        def settings(device: str, width: int) -> GrabberSettings:
+            return GrabberSettings(
+                device,
+                width,
+                config.height,
+                config.fourcc,
+                config.fps,
+                config.buffer_count,
+                api,
+                pace,
+            )
+
+        self._grabbers: list[OpenCVGrabber] = []
+        try:
+            if config.mode == "side_by_side":
+                sbs = settings(config.left_device, 2 * config.width)
+                self._grabbers.append(OpenCVGrabber(sbs, self._split))
+            else:
+                assert config.right_device is not None
+                left = settings(config.left_device, config.width)
+                self._grabbers.append(OpenCVGrabber(left, self._side("left")))
+                right = settings(config.right_device, config.width)
+                self._grabbers.append(OpenCVGrabber(right, self._side("right")))
+        except CameraError:
+            self.close()
+            raise
+        for g in self._grabbers:
+            g.start()
+
+    def _deliver(self, frame: StereoFrame) -> None:
+        while True:
+            try:
+                self._out.put_nowait(frame)
+                return
+            except queue.Full:
+                try:
+                    self._out.get_nowait()
+                    self.consumer_drops += 1
+                except queue.Empty:
+                    pass
+
+    def _side(self, side: str) -> Callable[[SideFrame], None]:
+        def on_frame(frame: SideFrame) -> None:
+            with self._lock:
+                pairs = self._pairer.push(side, frame)  # type: ignore[arg-type]
+            for pair in pairs:
+                self._deliver(pair)
+
+        return on_frame
+
+    def _split(self, frame: SideFrame) -> None:
+        w = frame.image.shape[1] // 2
+        meta = FrameMeta(self._side_by_side_seq, frame.t_s, frame.t_s, frame.seq, frame.seq)
+        self._side_by_side_seq += 1
+        self._deliver(StereoFrame(frame.image[:, :w].copy(), frame.image[:, w:].copy(), meta))
+
+    def read(self, timeout_s: float | None = None) -> StereoFrame:
+        """The next pair; raises NoFramesError, StreamEndedError or the capture thread's error."""
+        if timeout_s is None:
+            timeout_s = self._config.first_frame_timeout_s if self._first_read else 3.0 / self.fps
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                frame = self._out.get(timeout=min(0.05, max(deadline - time.monotonic(), 0.0)))
+                self._first_read = False
+                return frame
+            except queue.Empty:
+                pass
+            for g in self._grabbers:
+                if g.error is not None:
+                    raise g.error
+            if self._out.empty() and any(g.ended for g in self._grabbers):
+                raise StreamEndedError("source ended")
+            if time.monotonic() >= deadline:
+                devices = ", ".join(g.settings.device for g in self._grabbers)
+                raise NoFramesError(f"no stereo pair within {timeout_s:.2f} s from {devices}")
+
+    def stats(self) -> PairingStats:
+        """Pairing statistics (side-by-side mode counts pairs only)."""
+        with self._lock:
+            s = self._pairer.stats()
+        if self._config.mode == "side_by_side":
+            s.pairs = self._side_by_side_seq
+        return s
+
+    def close(self) -> None:
+        """Stop both capture threads and release the devices."""
+        for g in self._grabbers:
+            g.stop()

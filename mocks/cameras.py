@@ -1,0 +1,133 @@
+"""Mock stereo cameras: render the simulated world at the robot's actual pose at each exposure.
+
+Closed loop: the frames show wherever the (mock) robot really was when the frame was exposed.
+Runs in real time at the configured fps, or on a simulated clock as fast as rendering allows.
+Fault switches: dropped frames, timestamp jitter, left/right skew and capture latency (a frame
+is stamped `latency_s` after its exposure, as a real grabber does). Frames go through the same
+StereoPairer as the real cameras.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from drivers.cameras.errors import NoFramesError
+from drivers.cameras.pairing import PairingStats, SideFrame, StereoPairer
+from protocol.pose import Pose
+from protocol.records import StereoFrame
+
+_BUFFERED_FRAMES = 4
+
+
+class PoseSource(Protocol):
+    """Anything that knows where the robot flange really was at a host-monotonic time."""
+
+    def actual_pose_at(self, t_s: float) -> Pose: ...
+
+
+class StereoRenderer(Protocol):
+    """The simulated world's renderer: raw BGR left/right images for the pose at time `t_s`."""
+
+    def render(
+        self, pose_at: Callable[[float], Pose], t_s: float
+    ) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+@dataclass
+class CameraFaults:
+    """Switches for the mock's misbehaviour; change them while it runs."""
+
+    drop_probability: float = 0.0
+    jitter_s: float = 0.0
+    skew_s: float = 0.0
+    latency_s: float = 0.0
+    silent: bool = False
+
+
+class MockStereoCamera:
+    """A StereoCamera that renders `renderer` at `pose_source`'s actual pose, per eye and exposure."""
+
+    def __init__(
+        self,
+        renderer: StereoRenderer,
+        pose_source: PoseSource,
+        fps: float = 30.0,
+        faults: CameraFaults | None = None,
+        simulated: bool = False,
+        t0_s: float | None = None,
+        tolerance_s: float | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.fps = fps
+        self.faults = faults or CameraFaults()
+        self.simulated = simulated
+        self._renderer = renderer
+        self._pose_source = pose_source
+        self._rng = np.random.default_rng(seed)
+        self._t0_s = (0.0 if simulated else time.monotonic()) if t0_s is None else t0_s
+        self._tick = 0
+        self._pairer = StereoPairer(1.0 / fps, tolerance_s)
+        self._pending: list[StereoFrame] = []
+        self._closed = False
+
+    def _expose(self) -> list[tuple[str, SideFrame]]:
+        """Render one tick: both eyes, each at its own exposure time, stamped after the latency."""
+        f = self.faults
+        base = self._t0_s + self._tick / self.fps
+        t_left = base + self._rng.uniform(-f.jitter_s, f.jitter_s)
+        t_right = base + f.skew_s + self._rng.uniform(-f.jitter_s, f.jitter_s)
+        pose_at = self._pose_source.actual_pose_at
+        if t_left == t_right:
+            left, right = self._renderer.render(pose_at, t_left)
+        else:
+            left, _ = self._renderer.render(pose_at, t_left)
+            _, right = self._renderer.render(pose_at, t_right)
+        seq = self._tick
+        self._tick += 1
+        out = []
+        for side, t_exp, image in (("left", t_left, left), ("right", t_right, right)):
+            if f.drop_probability > 0 and self._rng.random() < f.drop_probability:
+                continue
+            stamp = t_exp + f.latency_s
+            out.append((side, SideFrame(stamp, seq, image, stamp)))
+        out.sort(key=lambda item: item[1].t_s)
+        return out
+
+    def read(self, timeout_s: float | None = None) -> StereoFrame:
+        """The next pair; raises NoFramesError when none forms within `timeout_s` (camera time)."""
+        if self._closed:
+            raise NoFramesError("camera closed")
+        timeout_s = 1.0 if timeout_s is None else timeout_s
+        if not self.simulated:
+            self._skip_missed_ticks()
+        start = self._t0_s + self._tick / self.fps
+        while not self._pending:
+            if self.faults.silent or self._t0_s + self._tick / self.fps - start > timeout_s:
+                if not self.simulated:
+                    time.sleep(timeout_s)
+                raise NoFramesError(f"no stereo pair within {timeout_s:.2f} s (mock camera)")
+            for side, frame in self._expose():
+                if not self.simulated:
+                    time.sleep(max(frame.t_s - time.monotonic(), 0.0))
+                self._pending.extend(self._pairer.push(side, frame))  # type: ignore[arg-type]
+        return self._pending.pop(0)
+
+    def _skip_missed_ticks(self) -> None:
+        """A reader slower than the camera loses frames, as a grabber's full queue does."""
+        behind = time.monotonic() - (self._t0_s + self._tick / self.fps + self.faults.latency_s)
+        buffered_s = _BUFFERED_FRAMES / self.fps
+        if behind > buffered_s:
+            self._tick += int((behind - buffered_s) * self.fps)
+
+    def stats(self) -> PairingStats:
+        """Pairing statistics, as for the real cameras."""
+        return self._pairer.stats()
+
+    def close(self) -> None:
+        """Stop delivering frames."""
+        self._closed = True

@@ -1,0 +1,94 @@
+"""The timestamp pairer: matching, learned offset, drops, skew statistics, drift errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drivers.cameras import SideFrame, StereoDriftError, StereoPairer
+
+P = 1 / 30
+IMG = np.zeros((2, 2, 3), np.uint8)
+
+
+def feed(pairer: StereoPairer, left_t: list[float], right_t: list[float]):
+    events = [(t, "left", k) for k, t in enumerate(left_t)] + [
+        (t, "right", k) for k, t in enumerate(right_t)
+    ]
+    out = []
+    for t, side, k in sorted(events):
+        out += pairer.push(side, SideFrame(t, k, IMG))
+    return out
+
+
+def test_pairs_in_step_streams_with_constant_offset():
+    t = np.arange(100) * P
+    pairs = feed(StereoPairer(P), list(t), list(t + 0.004))
+    assert len(pairs) == 100
+    assert all(p.meta.left_seq == p.meta.right_seq for p in pairs)
+    s = StereoPairer(P)
+    feed(s, list(t), list(t + 0.004))
+    stats = s.stats()
+    assert stats.skew_mean_s == pytest.approx(0.004)
+    assert stats.offset_s == pytest.approx(0.004)
+    assert stats.unpaired_left == stats.unpaired_right == 0
+
+
+def test_learned_offset_pairs_beyond_half_period_skew():
+    # 14 ms skew is inside the tolerance at first; once learned, 20 ms (beyond 16.7 ms) still pairs.
+    t = np.arange(60) * P
+    right = np.concatenate([t[:30] + 0.014, t[30:] + 0.020])
+    s = StereoPairer(P)
+    pairs = feed(s, list(t), list(right))
+    assert len(pairs) == 60
+    assert all(p.meta.left_seq == p.meta.right_seq for p in pairs)
+
+
+def test_dropped_frames_are_counted_and_never_mispaired():
+    t = np.arange(90) * P
+    left = [v for k, v in enumerate(t) if k not in (10, 11, 50)]
+    right = [v + 0.002 for k, v in enumerate(t) if k != 70]
+    s = StereoPairer(P)
+    events = [(v, "left", round(v / P)) for v in left] + [
+        (v, "right", round((v - 0.002) / P)) for v in right
+    ]
+    pairs = []
+    for v, side, seq in sorted(events):
+        pairs += s.push(side, SideFrame(v, seq, IMG))
+    assert len(pairs) == 86
+    assert all(p.meta.left_seq == p.meta.right_seq for p in pairs)
+    stats = s.stats()
+    assert stats.gap_drops_left == 3 and stats.seq_drops_left == 3
+    assert stats.gap_drops_right == 1
+    assert stats.unpaired_right == 3 and stats.unpaired_left == 1
+
+
+def test_jitter_keeps_nearest_partner():
+    rng = np.random.default_rng(0)
+    t = np.arange(300) * P
+    left = t + rng.uniform(-0.006, 0.006, t.size)
+    right = t + rng.uniform(-0.006, 0.006, t.size)
+    pairs = feed(StereoPairer(P), list(left), list(right))
+    assert len(pairs) == 300
+    assert all(p.meta.left_seq == p.meta.right_seq for p in pairs)
+
+
+def test_drift_beyond_tolerance_raises():
+    t = np.arange(200) * P
+    right = t + np.linspace(0.0, 0.2, t.size)  # 200 ms drift over 6.7 s: streams slip apart
+    with pytest.raises(StereoDriftError, match="not in step"):
+        feed(StereoPairer(P, learn_pairs=5), list(t), list(right))
+
+
+def test_silent_eye_overflows_queue_without_drift_error():
+    s = StereoPairer(P, max_queue=8)
+    for k in range(40):
+        assert s.push("left", SideFrame(k * P, k, IMG)) == []
+    assert s.stats().unpaired_left == 32
+
+
+def test_backwards_timestamps_rejected():
+    s = StereoPairer(P)
+    s.push("left", SideFrame(1.0, 0, IMG))
+    with pytest.raises(ValueError, match="backwards"):
+        s.push("left", SideFrame(0.5, 1, IMG))
