@@ -1,0 +1,102 @@
+"""The checkerboard: pattern parsing, board-frame corner coordinates and corner detection in stereo pairs."""
+
+from __future__ import annotations
+
+import logging
+import re
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from protocol.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+_PATTERN = re.compile(r"^\s*(\d+)\s*[xX]\s*(\d+)\s*$")
+# Plain images first (most accurate); histogram-normalised as the fallback for uneven lighting.
+_SB_FLAG_SETS = (cv2.CALIB_CB_ACCURACY, cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE)
+
+
+@dataclass(frozen=True)
+class Board:
+    """A chessboard with `cols` x `rows` inner corners (OpenCV's convention) and square size in mm."""
+
+    cols: int
+    rows: int
+    square_mm: float
+
+    def __post_init__(self) -> None:
+        if self.cols < 2 or self.rows < 2:
+            raise ConfigError(
+                f"pattern {self.cols}x{self.rows}: need at least 2x2 inner corners (count inner "
+                "corners, not squares)"
+            )
+        if not np.isfinite(self.square_mm) or self.square_mm <= 0:
+            raise ConfigError(f"square size must be a positive number of mm, got {self.square_mm}")
+
+    @classmethod
+    def parse(cls, pattern: str, square_mm: float) -> Board:
+        """Board from a 'COLSxROWS' string of inner corners, e.g. '9x6'."""
+        match = _PATTERN.match(pattern)
+        if match is None:
+            raise ConfigError(f"pattern {pattern!r}: expected COLSxROWS inner corners, e.g. '9x6'")
+        return cls(int(match.group(1)), int(match.group(2)), float(square_mm))
+
+    @property
+    def pattern_size(self) -> tuple[int, int]:
+        """(cols, rows) as OpenCV's patternSize."""
+        return self.cols, self.rows
+
+    @property
+    def n_corners(self) -> int:
+        """Number of inner corners."""
+        return self.cols * self.rows
+
+    def object_points(self) -> np.ndarray:
+        """(N, 3) corner coordinates in the board frame (mm, z = 0), in OpenCV's row-major order."""
+        ys, xs = np.mgrid[0 : self.rows, 0 : self.cols]
+        pts = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(self.n_corners)])
+        return pts * self.square_mm
+
+    def centre_mm(self) -> np.ndarray:
+        """The corner centroid in the board frame."""
+        return self.object_points().mean(axis=0)
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    if image.ndim == 2:
+        return image
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
+def detect_corners(image: np.ndarray, board: Board) -> np.ndarray | None:
+    """Sub-pixel inner corners (N, 2) in raw pixel coordinates, or None when the board is not found."""
+    grey = _grey(image)
+    for flags in _SB_FLAG_SETS:
+        found, corners = cv2.findChessboardCornersSB(grey, board.pattern_size, flags=flags)
+        if found and corners is not None:
+            return corners.reshape(-1, 2).astype(np.float64)
+    return None
+
+
+def match_order(left_px: np.ndarray, right_px: np.ndarray) -> np.ndarray:
+    """Right corners re-ordered so they correspond to the left ones.
+
+    A chessboard's corner order is only defined up to a 180 degree turn; in a stereo pair both views
+    see the board nearly the same way, so the order whose first-to-last direction agrees is kept.
+    """
+    d_left = left_px[-1] - left_px[0]
+    d_right = right_px[-1] - right_px[0]
+    return right_px if float(d_left @ d_right) >= 0 else right_px[::-1].copy()
+
+
+def detect_pair(
+    left: np.ndarray, right: np.ndarray, board: Board
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Corners in both views (right re-ordered to match left); None for a view where it is missing."""
+    left_px = detect_corners(left, board)
+    right_px = detect_corners(right, board)
+    if left_px is not None and right_px is not None:
+        right_px = match_order(left_px, right_px)
+    return left_px, right_px

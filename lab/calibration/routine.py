@@ -1,0 +1,271 @@
+"""The camera-to-robot routine: visit the pose set, detect and triangulate the board, fit, save."""
+
+from __future__ import annotations
+
+import csv
+import io
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from lab.calibration.board import Board, detect_pair
+from lab.calibration.devices import MovingRobot, StereoSource
+from lab.calibration.hand_eye import fit_camera_to_robot, kfold_residuals_mm
+from protocol.calibration import CameraToRobot
+from protocol.errors import ConfigError
+from protocol.io import atomic_write_text
+from protocol.pose import Pose
+from protocol.poses import PoseSet
+from protocol.rig import SafetyLimits
+from tracking.geometry import StereoGeometry
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[int, int, str], None]
+
+
+@dataclass(frozen=True)
+class PoseObservation:
+    """One visited pose: what the robot reported and where the board centre was seen (or why not)."""
+
+    index: int
+    commanded: Pose
+    reported: Pose | None
+    centre_cam_mm: np.ndarray | None
+    n_corners: int = 0
+    reason: str = ""
+    held_out: bool = False
+
+    @property
+    def ok(self) -> bool:
+        """True when the board was found in both views and triangulated."""
+        return self.centre_cam_mm is not None and self.reported is not None
+
+
+def board_centre_cam(
+    geometry: StereoGeometry, left_px: np.ndarray, right_px: np.ndarray
+) -> np.ndarray:
+    """Centroid of the triangulated corners in the camera frame: the point that moves with the flange."""
+    points = geometry.triangulate(left_px, right_px)
+    points = points[np.all(np.isfinite(points), axis=1)]
+    if len(points) == 0:
+        raise ValueError("no corner triangulated to a finite point")
+    return points.mean(axis=0)
+
+
+def observe_frame(
+    geometry: StereoGeometry, left: np.ndarray, right: np.ndarray, board: Board
+) -> tuple[np.ndarray | None, int, str]:
+    """(board centre or None, number of corners, reason when missing) for one stereo pair."""
+    left_px, right_px = detect_pair(left, right, board)
+    if left_px is None or right_px is None:
+        side = (
+            "both views"
+            if left_px is None and right_px is None
+            else ("left view" if left_px is None else "right view")
+        )
+        return None, 0, f"board not found in {side}"
+    return board_centre_cam(geometry, left_px, right_px), len(left_px), ""
+
+
+@dataclass(frozen=True)
+class CameraToRobotResult:
+    """Both fits, every pose's fate and the k-fold residuals; `affine` is the paper's transform."""
+
+    affine: CameraToRobot
+    rigid: CameraToRobot
+    observations: tuple[PoseObservation, ...]
+    kfold_affine_mm: np.ndarray
+    kfold_rigid_mm: np.ndarray
+
+    def save(self, directory: Path) -> None:
+        """Write camera_to_robot.json (affine), camera_to_robot_rigid.json, poses.csv, summary.md."""
+        directory = Path(directory)
+        self.affine.save(directory / "camera_to_robot.json")
+        self.rigid.save(directory / "camera_to_robot_rigid.json")
+        atomic_write_text(directory / "poses.csv", self.poses_csv())
+        atomic_write_text(directory / "summary.md", self.summary_markdown())
+        log.info("camera-to-robot calibration saved to %s", directory)
+
+    def poses_csv(self) -> str:
+        """Per pose: robot position, camera-frame board centre, status, held-out residuals."""
+        held_a = self._per_pose(self.affine)
+        held_r = self._per_pose(self.rigid)
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(
+            ["index", "robot_x_mm", "robot_y_mm", "robot_z_mm", "cam_x_mm", "cam_y_mm", "cam_z_mm",
+             "n_corners", "set", "affine_residual_mm", "rigid_residual_mm", "note"]
+        )  # fmt: skip
+        for obs in self.observations:
+            p = obs.reported.position if obs.reported else obs.commanded.position
+            c = obs.centre_cam_mm if obs.centre_cam_mm is not None else np.full(3, np.nan)
+            kind, ra = held_a.get(obs.index, ("rejected", float("nan")))
+            _, rr = held_r.get(obs.index, ("rejected", float("nan")))
+            w.writerow(
+                [obs.index, *(f"{v:.4f}" for v in p), *(f"{v:.4f}" for v in c), obs.n_corners,
+                 kind, f"{ra:.4f}", f"{rr:.4f}", obs.reason]
+            )  # fmt: skip
+        return buf.getvalue()
+
+    def _per_pose(self, fit: CameraToRobot) -> dict[int, tuple[str, float]]:
+        ok = [o.index for o in self.observations if o.ok]
+        train_idx, held_idx = _split_indices(self.observations)
+        out: dict[int, tuple[str, float]] = {}
+        for name, idx, res in (
+            ("train", train_idx, fit.train),
+            ("held_out", held_idx, fit.held_out),
+        ):
+            if res is not None:
+                for i, r in zip(idx, res.per_pose_mm, strict=True):
+                    out[ok[i]] = (name, r)
+        return out
+
+    def summary_markdown(self) -> str:
+        """Residual table (affine vs rigid), the affine's scale and shear, and rejected poses."""
+        n_ok = sum(o.ok for o in self.observations)
+        lines = [
+            "# Camera-to-robot calibration",
+            "",
+            f"- poses visited: {len(self.observations)}, used: {n_ok}, rejected: "
+            f"{len(self.observations) - n_ok}",
+            "- residual: Euclidean distance (mm) between the mapped board centre and the robot's",
+            "  reported position; the paper reports 0.124 +/- 0.062 mm on unseen poses (affine).",
+            "",
+            "| fit | train mean +/- std (mm) | held-out mean +/- std (mm) | held-out max (mm) "
+            "| k-fold mean +/- std (mm) |",
+            "|---|---|---|---|---|",
+        ]
+        for fit, kfold in ((self.affine, self.kfold_affine_mm), (self.rigid, self.kfold_rigid_mm)):
+            tr, ho = fit.train, fit.held_out
+            assert tr is not None and ho is not None
+            lines.append(
+                f"| {fit.kind} | {tr.mean_mm:.4f} +/- {tr.std_mm:.4f} | {ho.mean_mm:.4f} +/- "
+                f"{ho.std_mm:.4f} | {ho.max_mm:.4f} | {np.nanmean(kfold):.4f} +/- "
+                f"{np.nanstd(kfold, ddof=1):.4f} |"
+            )
+        n = self.affine.notes
+        lines += [
+            "",
+            f"Affine polar decomposition: rotation {n['rotation_deg']:.3f} deg, stretches "
+            f"{n['scale_max']:.5f} / {n['scale_mid']:.5f} / {n['scale_min']:.5f}, "
+            f"shear {n['shear']:.2e}.",
+        ]
+        rejected = [o for o in self.observations if not o.ok]
+        if rejected:
+            lines += ["", "Rejected poses:", ""]
+            lines += [f"- pose {o.index}: {o.reason}" for o in rejected]
+        return "\n".join(lines) + "\n"
+
+
+def _split_indices(observations: Sequence[PoseObservation]) -> tuple[np.ndarray, np.ndarray]:
+    """Train / held-out positions within the list of usable observations."""
+    usable = [o for o in observations if o.ok]
+    held = np.array([i for i, o in enumerate(usable) if o.held_out], dtype=int)
+    return np.setdiff1d(np.arange(len(usable)), held), held
+
+
+def fit_observations(
+    observations: Sequence[PoseObservation], held_out: Sequence[int]
+) -> CameraToRobotResult:
+    """Fit affine and rigid transforms on the usable observations; `held_out` are pose indices."""
+    held_set = {int(i) for i in held_out}
+    marked = tuple(replace(o, held_out=o.index in held_set) for o in observations)
+    usable = [o for o in marked if o.ok]
+    if len(usable) < 8:
+        raise ValueError(f"only {len(usable)} poses gave a board detection; need at least 8")
+    cam = np.array([o.centre_cam_mm for o in usable])
+    robot = np.array([o.reported.position for o in usable])  # type: ignore[union-attr]
+    R_flange = np.array([o.reported.rotation() for o in usable])  # type: ignore[union-attr]
+    train, held = _split_indices(marked)
+    if len(held) == 0 or len(train) < 4:
+        raise ValueError("need held-out poses and at least 4 training poses")
+    affine = fit_camera_to_robot("affine", cam, robot, train, held, R_flange)
+    rigid = fit_camera_to_robot("rigid", cam, robot, train, held, R_flange)
+    folds = min(5, len(usable))
+    return CameraToRobotResult(
+        affine,
+        rigid,
+        marked,
+        kfold_residuals_mm("affine", cam, robot, folds, R_robot_flange=R_flange),
+        kfold_residuals_mm("rigid", cam, robot, folds, R_robot_flange=R_flange),
+    )
+
+
+def _check_targets(poses: Sequence[Pose], speed_mm_s: float, safety: SafetyLimits | None) -> None:
+    if safety is None:
+        return
+    outside = [i for i, p in enumerate(poses) if not safety.contains(p.position)]
+    if outside:
+        raise ConfigError(
+            f"calibration poses {outside[:10]} lie outside the safety workspace "
+            f"{safety.workspace_min_mm}..{safety.workspace_max_mm}"
+        )
+    if speed_mm_s > safety.max_speed_mm_s:
+        raise ConfigError(f"speed {speed_mm_s} mm/s exceeds safety.max_speed_mm_s")
+
+
+def calibrate_camera_to_robot(
+    robot: MovingRobot,
+    camera: StereoSource,
+    geometry: StereoGeometry,
+    pose_set: PoseSet,
+    settle_s: float = 0.5,
+    progress: Progress | None = None,
+    *,
+    board: Board,
+    speed_mm_s: float = 20.0,
+    safety: SafetyLimits | None = None,
+    out_dir: Path | None = None,
+    sleep: Callable[[float], None] = time.sleep,
+) -> CameraToRobot:
+    """Run the pose-set routine and return the affine T_robot_cam (saved to `out_dir` if given).
+
+    Poses keep the robot's orientation at the start, as in the paper's translation-only grid, so
+    the unknown flange-to-board offset is absorbed by the fit (see `lab.calibration.hand_eye`).
+    Poses where the board is not found in both views are recorded and left out of the fit.
+    """
+    result = run_camera_to_robot(
+        robot, camera, geometry, pose_set, settle_s, progress,
+        board=board, speed_mm_s=speed_mm_s, safety=safety, sleep=sleep,
+    )  # fmt: skip
+    if out_dir is not None:
+        result.save(out_dir)
+    return result.affine
+
+
+def run_camera_to_robot(
+    robot: MovingRobot,
+    camera: StereoSource,
+    geometry: StereoGeometry,
+    pose_set: PoseSet,
+    settle_s: float = 0.5,
+    progress: Progress | None = None,
+    *,
+    board: Board,
+    speed_mm_s: float = 20.0,
+    safety: SafetyLimits | None = None,
+    sleep: Callable[[float], None] = time.sleep,
+) -> CameraToRobotResult:
+    """The routine of `calibrate_camera_to_robot`, returning both fits and every observation."""
+    start = robot.current_pose()
+    poses = [start.with_position(p) for p in pose_set.positions_mm]
+    _check_targets(poses, speed_mm_s, safety)
+    observations = []
+    for i, pose in enumerate(poses):
+        robot.move_to(pose, speed_mm_s)
+        sleep(settle_s)
+        reported = robot.current_pose()
+        frame = camera.grab()
+        centre, n, reason = observe_frame(geometry, frame.left, frame.right, board)
+        observations.append(PoseObservation(i, pose, reported, centre, n, reason))
+        if reason:
+            log.warning("pose %d: %s", i, reason)
+        if progress is not None:
+            progress(i + 1, len(poses), reason or "ok")
+    robot.move_to(start, speed_mm_s)
+    return fit_observations(observations, pose_set.held_out)
