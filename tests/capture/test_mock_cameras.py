@@ -1,0 +1,89 @@
+"""Mock stereo cameras: closed-loop rendering, drops, skew, jitter and latency on the timestamps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from capture.standins import BlobRenderer, TrajectoryPoseSource, blob_centroid
+from drivers.cameras import NoFramesError, StereoCamera, iter_frames
+from mocks.cameras import CameraFaults, MockStereoCamera
+
+
+def test_frames_show_the_pose_at_exposure_time(xyz_trajectory):
+    renderer = BlobRenderer()
+    source = TrajectoryPoseSource(xyz_trajectory, t0_s=10.0)
+    cam = MockStereoCamera(
+        renderer, source, fps=30, simulated=True, t0_s=10.0, faults=CameraFaults(latency_s=0.05)
+    )
+    assert isinstance(cam, StereoCamera)
+    frames = list(iter_frames(cam, count=40))
+    assert [f.meta.seq for f in frames] == list(range(40))
+    for f in frames[::7]:
+        t_exposure = f.meta.t_left_s - 0.05
+        expected, _ = renderer.project(source.actual_pose_at(t_exposure).position)
+        assert np.allclose(blob_centroid(f.left), expected, atol=0.3)
+    assert frames[0].meta.t_left_s == pytest.approx(10.05)
+
+
+def test_drops_are_counted_and_pairs_stay_matched(xyz_trajectory):
+    cam = MockStereoCamera(
+        BlobRenderer(),
+        TrajectoryPoseSource(xyz_trajectory),
+        fps=30,
+        simulated=True,
+        faults=CameraFaults(drop_probability=0.1),
+        seed=4,
+    )
+    frames = list(iter_frames(cam, count=100))
+    assert all(f.meta.left_seq == f.meta.right_seq for f in frames)
+    stats = cam.stats()
+    assert stats.unpaired_left + stats.unpaired_right > 5
+    assert stats.seq_drops_left + stats.seq_drops_right > 5
+    ticks = frames[-1].meta.left_seq + 1
+    assert ticks > 100  # some ticks lost an eye
+
+
+def test_skew_and_jitter_show_in_statistics(xyz_trajectory):
+    renderer = BlobRenderer()
+    cam = MockStereoCamera(
+        renderer,
+        TrajectoryPoseSource(xyz_trajectory),
+        fps=30,
+        simulated=True,
+        faults=CameraFaults(skew_s=0.008, jitter_s=0.002),
+        seed=1,
+    )
+    frames = list(iter_frames(cam, count=60))
+    stats = cam.stats()
+    assert stats.skew_mean_s == pytest.approx(0.008, abs=0.001)
+    assert 0.0005 < stats.skew_std_s < 0.003
+    assert renderer.calls == 2 * 60  # each eye rendered at its own exposure time
+    assert all(abs(f.meta.skew_s - 0.008) < 0.0045 for f in frames)
+
+
+def test_silent_camera_times_out(xyz_trajectory):
+    cam = MockStereoCamera(
+        BlobRenderer(),
+        TrajectoryPoseSource(xyz_trajectory),
+        simulated=True,
+        faults=CameraFaults(silent=True),
+    )
+    with pytest.raises(NoFramesError):
+        cam.read(0.1)
+
+
+def test_real_time_mode_paces_frames(xyz_trajectory):
+    import time
+
+    cam = MockStereoCamera(
+        BlobRenderer(),
+        TrajectoryPoseSource(xyz_trajectory, time.monotonic()),
+        fps=50,
+        faults=CameraFaults(latency_s=0.02),
+    )
+    frames = list(iter_frames(cam, count=10))
+    now = time.monotonic()
+    assert frames[-1].meta.t_left_s <= now + 1e-3  # never delivered before its timestamp
+    dt = np.diff([f.meta.t_left_s for f in frames])
+    assert np.allclose(dt, 0.02, atol=1e-6)

@@ -1,0 +1,89 @@
+"""The OpenCV capture path (the one CAP_V4L2 uses) on video files, and its errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from drivers.cameras import DeviceMissingError, FormatNotSupportedError, iter_frames
+from drivers.cameras.v4l2 import V4L2StereoCamera
+from protocol.rig import CameraConfig
+
+W, H, N = 64, 48, 30
+
+
+def write_video(path: Path, offset: int, width: int = W) -> None:
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"HFYU"), 30, (width, H))
+    assert vw.isOpened()
+    for k in range(N):
+        vw.write(np.full((H, width, 3), (k * 5 + offset) % 256, np.uint8))
+    vw.release()
+
+
+def config(left: Path, right: Path | None, **kw) -> CameraConfig:
+    return CameraConfig(
+        left_device=str(left),
+        right_device=str(right) if right else None,
+        width=W,
+        height=H,
+        fps=30,
+        fourcc="HFYU",
+        **kw,
+    )
+
+
+def test_pair_of_files_paced_gives_matched_pairs(tmp_path):
+    write_video(tmp_path / "l.avi", 0)
+    write_video(tmp_path / "r.avi", 100)
+    cam = V4L2StereoCamera(
+        config(tmp_path / "l.avi", tmp_path / "r.avi"), api=cv2.CAP_ANY, pace=True
+    )
+    try:
+        frames = list(iter_frames(cam))
+    finally:
+        cam.close()
+    assert len(frames) >= N - 2
+    for f in frames:
+        k = f.meta.left_seq
+        assert f.meta.right_seq == k
+        assert f.left[0, 0, 0] == (k * 5) % 256 and f.right[0, 0, 0] == (k * 5 + 100) % 256
+    t = np.array([f.meta.t_left_s for f in frames])
+    assert np.median(np.diff(t)) == pytest.approx(1 / 30, abs=0.005)
+
+
+def test_side_by_side_file_splits_halves(tmp_path):
+    path = tmp_path / "sbs.avi"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"HFYU"), 30, (2 * W, H))
+    for k in range(10):
+        img = np.zeros((H, 2 * W, 3), np.uint8)
+        img[:, :W] = k
+        img[:, W:] = 200 + k
+        vw.write(img)
+    vw.release()
+    cam = V4L2StereoCamera(config(path, None, mode="side_by_side"), api=cv2.CAP_ANY)
+    try:
+        frames = list(iter_frames(cam))
+    finally:
+        cam.close()
+    assert [f.left[0, 0, 0] for f in frames] == list(range(10))
+    assert [f.right[0, 0, 0] for f in frames] == [200 + k for k in range(10)]
+    assert frames[0].left.shape == (H, W, 3)
+
+
+def test_missing_device_is_a_clear_error(tmp_path):
+    with pytest.raises(DeviceMissingError, match="no such device"):
+        V4L2StereoCamera(
+            CameraConfig(left_device="/dev/video-stereotap-absent", right_device="/dev/video-x")
+        )
+    with pytest.raises(DeviceMissingError, match="cannot open"):
+        V4L2StereoCamera(config(tmp_path / "absent.avi", tmp_path / "absent2.avi"), api=cv2.CAP_ANY)
+
+
+def test_wrong_size_is_format_error(tmp_path):
+    write_video(tmp_path / "l.avi", 0, width=80)
+    write_video(tmp_path / "r.avi", 0, width=80)
+    with pytest.raises(FormatNotSupportedError, match="size 80x48 instead of 64x48"):
+        V4L2StereoCamera(config(tmp_path / "l.avi", tmp_path / "r.avi"), api=cv2.CAP_ANY)
