@@ -8,8 +8,9 @@ from collections.abc import Callable
 
 import numpy as np
 
+from drivers.cameras.interface import StereoCamera
 from lab.calibration.board import Board, detect_pair
-from lab.calibration.devices import MovingRobot, StereoSource
+from lab.calibration.devices import MovingRobot, settle_and_grab
 from lab.calibration.stereo import StereoCalibrationResult, StereoView, calibrate_stereo
 from protocol.errors import ConfigError
 from protocol.pose import Pose, matrix_to_quat, rotvec_to_matrix
@@ -54,7 +55,7 @@ def tilted_poses(
 
 def capture_views(
     robot: MovingRobot,
-    camera: StereoSource,
+    camera: StereoCamera,
     poses: list[Pose],
     board: Board,
     *,
@@ -68,8 +69,7 @@ def capture_views(
     size = (0, 0)
     for i, pose in enumerate(poses):
         robot.move_to(pose, speed_mm_s)
-        sleep(settle_s)
-        frame = camera.grab()
+        frame = settle_and_grab(camera, settle_s, sleep)
         size = (frame.left.shape[1], frame.left.shape[0])
         left_px, right_px = detect_pair(frame.left, frame.right, board)
         views.append(StereoView(f"pose{i:03d}", left_px, right_px))
@@ -80,7 +80,7 @@ def capture_views(
 
 def calibrate_stereo_with_robot(
     robot: MovingRobot,
-    camera: StereoSource,
+    camera: StereoCamera,
     board: Board,
     safety: SafetyLimits,
     *,

@@ -1,11 +1,17 @@
-"""What the calibration routines need from a robot and a stereo camera (structural, any driver fits)."""
+"""What the calibration routines need from a robot, and how they take a frame that postdates a move."""
 
 from __future__ import annotations
 
+import logging
+import time
+from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
+from drivers.cameras.interface import StereoCamera
 from protocol.pose import Pose
 from protocol.records import StereoFrame
+
+log = logging.getLogger(__name__)
 
 
 @runtime_checkable
@@ -17,8 +23,32 @@ class MovingRobot(Protocol):
     def current_pose(self) -> Pose: ...
 
 
-@runtime_checkable
-class StereoSource(Protocol):
-    """A stereo camera that hands out the next synchronised raw pair."""
+def fresh_frame(
+    camera: StereoCamera,
+    not_before_s: float,
+    max_skip: int = 30,
+    timeout_s: float | None = 2.0,
+) -> StereoFrame:
+    """The first pair stamped at or after `not_before_s` (host monotonic): queued frames show motion.
 
-    def grab(self) -> StereoFrame: ...
+    After `max_skip` older pairs the next one is taken anyway (a source on another clock).
+    """
+    frame = camera.read(timeout_s)
+    skipped = 0
+    while frame.meta.t_s < not_before_s and skipped < max_skip:
+        frame = camera.read(timeout_s)
+        skipped += 1
+    if skipped == max_skip:
+        log.warning("camera timestamps stay before the settle time; using the latest pair")
+    return frame
+
+
+def settle_and_grab(
+    camera: StereoCamera,
+    settle_s: float,
+    sleep: Callable[[float], None] = time.sleep,
+    clock: Callable[[], float] = time.monotonic,
+) -> StereoFrame:
+    """Wait `settle_s` after a move, then return a pair captured after the wait."""
+    sleep(settle_s)
+    return fresh_frame(camera, clock())

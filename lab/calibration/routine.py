@@ -12,8 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.cameras.interface import StereoCamera
 from lab.calibration.board import Board, detect_pair
-from lab.calibration.devices import MovingRobot, StereoSource
+from lab.calibration.devices import MovingRobot, settle_and_grab
 from lab.calibration.hand_eye import fit_camera_to_robot, kfold_residuals_mm
 from protocol.calibration import CameraToRobot
 from protocol.errors import ConfigError
@@ -211,7 +212,7 @@ def _check_targets(poses: Sequence[Pose], speed_mm_s: float, safety: SafetyLimit
 
 def calibrate_camera_to_robot(
     robot: MovingRobot,
-    camera: StereoSource,
+    camera: StereoCamera,
     geometry: StereoGeometry,
     pose_set: PoseSet,
     settle_s: float = 0.5,
@@ -240,7 +241,7 @@ def calibrate_camera_to_robot(
 
 def run_camera_to_robot(
     robot: MovingRobot,
-    camera: StereoSource,
+    camera: StereoCamera,
     geometry: StereoGeometry,
     pose_set: PoseSet,
     settle_s: float = 0.5,
@@ -258,9 +259,8 @@ def run_camera_to_robot(
     observations = []
     for i, pose in enumerate(poses):
         robot.move_to(pose, speed_mm_s)
-        sleep(settle_s)
+        frame = settle_and_grab(camera, settle_s, sleep)
         reported = robot.current_pose()
-        frame = camera.grab()
         centre, n, reason = observe_frame(geometry, frame.left, frame.right, board)
         observations.append(PoseObservation(i, pose, reported, centre, n, reason))
         if reason:
