@@ -1,0 +1,103 @@
+"""The paper's metric (mean Euclidean distance along the moved axes) and companions per run."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from lab.evaluation.align import AlignedPaths, align
+from lab.evaluation.run import RunData, RunMeta
+from protocol.calibration import CameraToRobot
+
+THRESHOLDS_MM = (1.0, 2.0, 4.0)
+
+
+@dataclass(frozen=True)
+class RunMetrics:
+    """Errors of one run in mm (robot frame) and the share of frames within 1 / 2 / 4 mm."""
+
+    mean_error_mm: float
+    std_error_mm: float
+    median_error_mm: float
+    p95_error_mm: float
+    max_error_mm: float
+    error_x_mm: float
+    error_y_mm: float
+    error_z_mm: float
+    within_1mm: float
+    within_2mm: float
+    within_4mm: float
+    n_frames: int
+    n_valid: int
+    duration_s: float
+    video_latency_s: float
+
+    def as_row(self) -> dict[str, float | int]:
+        """The metrics as a flat mapping for results.csv."""
+        return asdict(self)
+
+
+def errors_mm(paths: AlignedPaths, axes: tuple[int, ...]) -> np.ndarray:
+    """Per-frame Euclidean distance between tracked and true displacement over `axes`."""
+    diff = paths.tracked_mm[:, list(axes)] - paths.truth_mm[:, list(axes)]
+    return np.linalg.norm(diff, axis=1)
+
+
+def compute_metrics(
+    paths: AlignedPaths, axes: tuple[int, ...], video_latency_s: float
+) -> RunMetrics:
+    """Summarise aligned paths; NaN errors when no frame could be compared."""
+    e = errors_mm(paths, axes)
+    nan = float("nan")
+    if e.size == 0:
+        per_axis = (nan, nan, nan)
+        stats = (nan,) * 5
+        within = (nan,) * len(THRESHOLDS_MM)
+        duration = 0.0
+    else:
+        per_axis = tuple(float(v) for v in np.abs(paths.tracked_mm - paths.truth_mm).mean(axis=0))
+        stats = (
+            float(e.mean()),
+            float(e.std(ddof=1)) if e.size > 1 else 0.0,
+            float(np.median(e)),
+            float(np.percentile(e, 95)),
+            float(e.max()),
+        )
+        within = tuple(float(np.mean(e <= th)) for th in THRESHOLDS_MM)
+        duration = float(paths.t_s[-1] - paths.t_s[0])
+    return RunMetrics(
+        *stats, *per_axis, *within, paths.n_frames, paths.n_valid, duration, video_latency_s
+    )
+
+
+def evaluate_run(
+    run: RunData, cam_to_robot: CameraToRobot, video_latency_s: float = 0.0
+) -> tuple[RunMetrics, AlignedPaths]:
+    """Align one run and measure it along the axes its stage moved."""
+    paths = align(run, cam_to_robot, video_latency_s)
+    return compute_metrics(paths, run.meta.axes, video_latency_s), paths
+
+
+def estimate_latency_s(
+    run: RunData,
+    cam_to_robot: CameraToRobot,
+    search_s: tuple[float, float] = (-0.2, 0.2),
+    step_s: float = 0.002,
+) -> float:
+    """The video-to-robot latency that minimises the mean error (grid search), for reporting."""
+    candidates = np.arange(search_s[0], search_s[1] + step_s / 2, step_s)
+    scores = []
+    for lat in candidates:
+        e = errors_mm(align(run, cam_to_robot, float(lat)), run.meta.axes)
+        scores.append(e.mean() if e.size else np.inf)
+    return float(candidates[int(np.argmin(scores))])
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """A run's metadata, metrics and aligned paths (kept for the path figures)."""
+
+    meta: RunMeta
+    metrics: RunMetrics
+    paths: AlignedPaths

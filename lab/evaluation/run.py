@@ -1,0 +1,67 @@
+"""One run's data as the evaluation needs it: tracked samples, robot ground truth and metadata."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol.records import RobotSample, TrackSample
+from protocol.trajectory import STAGE_AXES, Stage
+
+
+@dataclass(frozen=True)
+class RunMeta:
+    """What a run was: the columns of results.csv that identify it."""
+
+    run_id: str
+    phantom: str
+    stage: Stage
+    velocity_mm_s: float
+    trajectory: str
+    n_points: int
+    backend: str
+    group: str = "protocol"
+    complete: bool = True
+
+    @property
+    def axes(self) -> tuple[int, ...]:
+        """Indices of the axes the stage moved."""
+        return STAGE_AXES[self.stage]
+
+
+@dataclass(frozen=True)
+class RunData:
+    """Tracked positions (camera frame, host clock) and robot positions (robot frame, host clock)."""
+
+    meta: RunMeta
+    track_t_s: np.ndarray
+    track_position_cam_mm: np.ndarray
+    track_valid: np.ndarray
+    truth_t_s: np.ndarray
+    truth_position_mm: np.ndarray
+
+    def __post_init__(self) -> None:
+        n, m = len(self.track_t_s), len(self.truth_t_s)
+        if np.shape(self.track_position_cam_mm) != (n, 3) or np.shape(self.track_valid) != (n,):
+            raise ValueError("track arrays must be (N,), (N, 3) and (N,)")
+        if np.shape(self.truth_position_mm) != (m, 3):
+            raise ValueError("truth arrays must be (M,) and (M, 3)")
+        if m < 2 or np.any(np.diff(self.truth_t_s) <= 0):
+            raise ValueError("ground truth needs at least 2 samples with increasing timestamps")
+
+    @classmethod
+    def from_samples(
+        cls, meta: RunMeta, tracks: Sequence[TrackSample], robot: Sequence[RobotSample]
+    ) -> RunData:
+        """Build from the live records: TrackSample.t_s and RobotSample.t_host_s share the host clock."""
+        robot = sorted(robot, key=lambda s: s.t_host_s)
+        return cls(
+            meta,
+            np.array([s.t_s for s in tracks], dtype=float),
+            np.array([s.position_mm for s in tracks], dtype=float).reshape(-1, 3),
+            np.array([s.valid for s in tracks], dtype=bool),
+            np.array([s.t_host_s for s in robot], dtype=float),
+            np.array([s.pose.position_mm for s in robot], dtype=float).reshape(-1, 3),
+        )
