@@ -1,0 +1,1 @@
+"""ABB IRC5 robots over RWS (RobotWare's web services) and EGM (Externally Guided Motion)."""

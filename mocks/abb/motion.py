@@ -1,0 +1,240 @@
+"""The mock controller's motion system: joint state advanced every servo cycle, with a pose history.
+
+One thread ticks on an absolute-deadline schedule (4 ms by default). Each tick advances the active
+motion (MoveL, MoveAbsJ or EGM guidance), records the TCP pose against time.monotonic(), and calls
+the tick listeners (the EGM peer). RAPID-side calls block until their motion finishes or is halted.
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from mocks.abb import kinematics as kin
+from protocol.pose import Pose, matrix_to_rotvec, rotvec_to_matrix
+
+log = logging.getLogger(__name__)
+
+
+class MotionHalted(RuntimeError):
+    """The motion was stopped before it finished (program stop, motors off, fault)."""
+
+
+@dataclass
+class _Plan:
+    kind: str  # "linear" | "joint"
+    t0_s: float
+    duration_s: float
+    start_T: np.ndarray
+    end_T: np.ndarray
+    start_q: np.ndarray
+    end_q: np.ndarray
+    done: threading.Event
+    error: str = ""
+
+
+@dataclass
+class EgmState:
+    """Live EGM guidance: the joint reference and speed reference the servo follows."""
+
+    servo: kin.EgmServo
+    q_ref_rad: np.ndarray
+    qdot_ref_rad_s: np.ndarray
+    q_start_rad: np.ndarray
+    max_pos_deviation_rad: float
+
+
+class MotionSystem:
+    """Joint state of one IRB-120, advanced in real time by a servo thread."""
+
+    def __init__(self, q0_rad: np.ndarray, period_s: float = 0.004, history_s: float = 120.0):
+        self.period_s = period_s
+        self._lock = threading.RLock()
+        self._q = np.asarray(q0_rad, dtype=float).copy()
+        self._plan: _Plan | None = None
+        self.egm: EgmState | None = None
+        self._history: deque[tuple[float, np.ndarray, np.ndarray]] = deque(
+            maxlen=int(history_s / period_s)
+        )
+        self._listeners: list[Callable[[float], None]] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.tick_count = 0
+        self._record(time.monotonic())
+
+    # --- lifecycle ---------------------------------------------------------------------------
+    def add_listener(self, fn: Callable[[float], None]) -> None:
+        """Call `fn(t_s)` after every servo tick (t_s on time.monotonic())."""
+        self._listeners.append(fn)
+
+    def start(self) -> None:
+        """Start the servo thread."""
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="mock-irc5-servo", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        """Stop the servo thread and release anything waiting on a motion."""
+        self.halt("controller shut down")
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            next_t += self.period_s
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -5 * self.period_s:
+                next_t = time.monotonic()  # far behind (machine stalled): resynchronise
+            now = time.monotonic()
+            try:
+                self._tick(now)
+                for fn in self._listeners:
+                    fn(now)
+            except Exception:
+                log.exception("servo tick failed")
+
+    # --- state ------------------------------------------------------------------------------
+    @property
+    def joints_rad(self) -> np.ndarray:
+        """Current joint angles (rad)."""
+        with self._lock:
+            return self._q.copy()
+
+    def tcp(self) -> np.ndarray:
+        """Current tool0 transform (mm)."""
+        return kin.forward(self.joints_rad)
+
+    @property
+    def busy(self) -> bool:
+        """True while a MoveL/MoveAbsJ or EGM guidance is active."""
+        with self._lock:
+            return self._plan is not None or self.egm is not None
+
+    def actual_pose_at(self, t_s: float) -> Pose:
+        """The TCP pose at host-monotonic time `t_s`, interpolated from the history (clamped)."""
+        with self._lock:
+            hist = list(self._history)
+        times = [h[0] for h in hist]
+        i = bisect.bisect_left(times, t_s)
+        if i <= 0:
+            return Pose.from_position(hist[0][1], tuple(hist[0][2]))
+        if i >= len(hist):
+            return Pose.from_position(hist[-1][1], tuple(hist[-1][2]))
+        (ta, pa, qa), (tb, pb, qb) = hist[i - 1], hist[i]
+        w = (t_s - ta) / max(tb - ta, 1e-12)
+        if float(qa @ qb) < 0:
+            qb = -qb
+        quat = (1 - w) * qa + w * qb
+        return Pose.from_position(pa + w * (pb - pa), tuple(quat / np.linalg.norm(quat)))
+
+    def _record(self, t_s: float) -> None:
+        pose = kin.forward_pose(self._q)
+        self._history.append((t_s, pose.position, np.asarray(pose.quat_wxyz)))
+
+    # --- commands from the RAPID stand-in ---------------------------------------------------
+    def move_linear(self, T_target: np.ndarray, v_tcp_mm_s: float, v_ori_deg_s: float) -> None:
+        """MoveL: straight line at v_tcp, orientation by a constant-rate rotation; blocks."""
+        start_T = self.tcp()
+        dist = float(np.linalg.norm(T_target[:3, 3] - start_T[:3, 3]))
+        angle = float(np.linalg.norm(matrix_to_rotvec(T_target[:3, :3] @ start_T[:3, :3].T)))
+        duration = max(dist / v_tcp_mm_s, np.rad2deg(angle) / v_ori_deg_s, self.period_s)
+        kin.inverse(T_target, self.joints_rad)  # unreachable targets fail before moving
+        self._execute("linear", duration, start_T, T_target, self.joints_rad, self.joints_rad)
+
+    def move_abs_joint(self, q_target_rad: np.ndarray, v_tcp_mm_s: float) -> None:
+        """MoveAbsJ: joint interpolation, as fast as the slowest joint and v_tcp allow; blocks."""
+        q0 = self.joints_rad
+        q1 = np.asarray(q_target_rad, dtype=float)
+        if np.any(q1 < kin.JOINT_MIN_RAD) or np.any(q1 > kin.JOINT_MAX_RAD):
+            raise MotionHalted("jointtarget outside the joint limits")
+        t_joint = float(np.max(np.abs(q1 - q0) / kin.JOINT_SPEED_MAX_RAD_S))
+        dist = float(np.linalg.norm(kin.forward(q1)[:3, 3] - kin.forward(q0)[:3, 3]))
+        duration = max(t_joint, dist / v_tcp_mm_s, self.period_s)
+        T0 = kin.forward(q0)
+        self._execute("joint", duration, T0, kin.forward(q1), q0, q1)
+
+    def _execute(self, kind, duration, T0, T1, q0, q1) -> None:
+        plan = _Plan(kind, time.monotonic(), duration, T0, T1, q0, q1, threading.Event())
+        with self._lock:
+            if self._plan is not None or self.egm is not None:
+                raise MotionHalted("another motion is active")
+            self._plan = plan
+        plan.done.wait()
+        if plan.error:
+            raise MotionHalted(plan.error)
+
+    def egm_begin(self, profile: kin.ServoProfile, max_pos_deviation_deg: float) -> None:
+        """Start EGM guidance holding the current position."""
+        with self._lock:
+            if self._plan is not None:
+                raise MotionHalted("EGM cannot start during a move")
+            q = self._q.copy()
+            self.egm = EgmState(
+                kin.EgmServo(profile), q, np.zeros(6), q, np.deg2rad(max_pos_deviation_deg)
+            )
+
+    def egm_set_reference(self, q_ref_rad: np.ndarray, qdot_ref_rad_s: np.ndarray) -> None:
+        """New EGM reference from the sensor (ignored when no session is active)."""
+        with self._lock:
+            if self.egm is not None:
+                self.egm.q_ref_rad = np.asarray(q_ref_rad, dtype=float)
+                self.egm.qdot_ref_rad_s = np.asarray(qdot_ref_rad_s, dtype=float)
+
+    def egm_end(self) -> None:
+        """EGMStop \\EGM_STOP_HOLD: stop where the robot is."""
+        with self._lock:
+            self.egm = None
+
+    def halt(self, reason: str) -> None:
+        """Stop every motion at once (program stop, motors off)."""
+        with self._lock:
+            plan, self._plan, self.egm = self._plan, None, None
+        if plan is not None:
+            plan.error = reason
+            plan.done.set()
+
+    # --- one servo cycle ----------------------------------------------------------------------
+    def _tick(self, now: float) -> None:
+        with self._lock:
+            self.tick_count += 1
+            plan = self._plan
+            if plan is not None:
+                self._advance_plan(plan, now)
+            elif self.egm is not None:
+                egm = self.egm
+                q_new = egm.servo.step(self._q, egm.q_ref_rad, egm.qdot_ref_rad_s, self.period_s)
+                if np.max(np.abs(q_new - egm.q_start_rad)) > egm.max_pos_deviation_rad:
+                    log.warning("EGM MaxPosDeviation exceeded: holding")
+                    self.egm = None
+                else:
+                    self._q = q_new
+            self._record(now)
+
+    def _advance_plan(self, plan: _Plan, now: float) -> None:
+        u = min(1.0, (now - plan.t0_s) / plan.duration_s)
+        try:
+            if plan.kind == "joint":
+                self._q = plan.start_q + u * (plan.end_q - plan.start_q)
+            else:
+                T = np.eye(4)
+                T[:3, 3] = plan.start_T[:3, 3] + u * (plan.end_T[:3, 3] - plan.start_T[:3, 3])
+                rel = matrix_to_rotvec(plan.end_T[:3, :3] @ plan.start_T[:3, :3].T)
+                T[:3, :3] = rotvec_to_matrix(u * rel) @ plan.start_T[:3, :3]
+                self._q = kin.inverse(T, self._q)
+        except kin.IkError as err:
+            plan.error = str(err)
+            u = 1.0
+        if u >= 1.0:
+            self._plan = None
+            plan.done.set()

@@ -1,0 +1,151 @@
+"""Python stand-in for drivers/abb/rapid/StereotapLab.mod: the same PERS data, signal and commands.
+
+`main` waits for `st_cmd`, runs it (1 MoveL, 2 MoveAbsJ, 3 EGM pose session, 4 EGM joint
+session), writes `st_error` on failure, bumps `st_ack` and clears `st_cmd`, exactly as the module.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from drivers.abb import rapid_data as rd
+from mocks.abb import kinematics as kin
+from mocks.abb.egm_peer import EgmSession
+from mocks.abb.motion import MotionHalted
+
+if TYPE_CHECKING:
+    from mocks.abb.controller import MockIrc5
+
+log = logging.getLogger(__name__)
+
+MODULE = "StereotapLab"
+CMD_MOVEL, CMD_MOVEABSJ, CMD_EGM_POSE, CMD_EGM_JOINT = 1, 2, 3, 4
+STOP_EGM = ("Local", "DRV_1", "stop_egm")
+
+# The module's PERS data and their initial values (as in the .mod file).
+PERS_DEFAULTS: dict[str, str] = {
+    "st_cmd": "0",
+    "st_ack": "0",
+    "st_error": '""',
+    "st_target": "[[400,0,300],[0,0,1,0],[0,0,0,0],[9E+09,9E+09,9E+09,9E+09,9E+09,9E+09]]",
+    "st_jtarget": "[[0,30,15,0,45,0],[9E+09,9E+09,9E+09,9E+09,9E+09,9E+09]]",
+    "st_speed": "[100,500,5000,1000]",
+    "st_egm_conv_mm": "1",
+    "st_egm_conv_deg": "0.5",
+    "st_egm_maxspeeddev": "1000",
+    "st_egm_rate_ms": "4",
+    "st_egm_timeout_s": "1",
+}
+
+
+class RapidError(RuntimeError):
+    """A RAPID run-time error the module's ERROR handler reports in st_error."""
+
+
+class LabProgram:
+    """Executes the lab module in a thread while RAPID execution is 'running'."""
+
+    def __init__(self, ctl: MockIrc5):
+        self._ctl = ctl
+        self._halt = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def running(self) -> bool:
+        """True while the program thread runs."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def start(self) -> None:
+        """Start (or continue) the program."""
+        if self.running:
+            return
+        self._halt.clear()
+        self._thread = threading.Thread(target=self._main, name="mock-rapid", daemon=True)
+        self._thread.start()
+
+    def halt(self) -> None:
+        """Stop the program at once (program stop, motors off)."""
+        self._halt.set()
+        self._ctl.motion.halt("RAPID execution stopped")
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+
+    def _num(self, name: str) -> float:
+        return float(rd.numbers(self._ctl.get_variable([self._ctl.task, name]))[0])
+
+    def _set(self, name: str, literal: str) -> None:
+        self._ctl.set_variable([self._ctl.task, name], literal)
+
+    def _main(self) -> None:
+        try:
+            while not self._halt.is_set():
+                if self._num("st_cmd") == 0:
+                    time.sleep(0.004)
+                    continue
+                cmd = int(self._num("st_cmd"))
+                try:
+                    self._run(cmd)
+                except (RapidError, MotionHalted, kin.IkError, ValueError) as err:
+                    if self._halt.is_set():
+                        return  # stopped mid-instruction: PP stays, nothing is acknowledged
+                    self._set("st_error", rd.string(str(err)))
+                    self._ctl.add_elog(80001, "StereotapLab error", str(err))
+                self._set("st_ack", rd.num(self._num("st_ack") + 1))
+                self._set("st_cmd", "0")
+        finally:
+            self._ctl.program_ended()
+
+    def _speed(self) -> tuple[float, float]:
+        v = rd.numbers(self._ctl.get_variable([self._ctl.task, "st_speed"]))
+        return v[0], v[1]
+
+    def _run(self, cmd: int) -> None:
+        motion = self._ctl.motion
+        if cmd == CMD_MOVEL:
+            pose, _ = rd.parse_robtarget(self._ctl.get_variable([self._ctl.task, "st_target"]))
+            motion.move_linear(pose.matrix(), *self._speed())
+        elif cmd == CMD_MOVEABSJ:
+            q = rd.parse_jointtarget(self._ctl.get_variable([self._ctl.task, "st_jtarget"]))
+            motion.move_abs_joint(np.deg2rad(q), self._speed()[0])
+        elif cmd in (CMD_EGM_POSE, CMD_EGM_JOINT):
+            self._egm_session("pose" if cmd == CMD_EGM_POSE else "joint")
+        else:
+            raise RapidError(f"unknown command {cmd}")
+
+    def _egm_session(self, mode: str) -> None:
+        ctl = self._ctl
+        session = EgmSession(
+            remote=ctl.egm_remote,
+            mode=mode,
+            sample_rate_ms=int(self._num("st_egm_rate_ms")),
+            comm_timeout_s=self._num("st_egm_timeout_s"),
+            conv_mm=self._num("st_egm_conv_mm"),
+            conv_deg=self._num("st_egm_conv_deg"),
+        )
+        profile = replace(ctl.profile, max_speed_deviation_deg_s=self._num("st_egm_maxspeeddev"))
+        timed_out = threading.Event()
+        ctl.egm_peer.on_comm_timeout = timed_out.set
+        ctl.motion.egm_begin(profile, max_pos_deviation_deg=1000.0)
+        ctl.egm_peer.begin(session)
+        try:
+            while True:
+                if self._halt.is_set():
+                    raise MotionHalted("RAPID execution stopped")
+                if ctl.get_signal(STOP_EGM) >= 0.5:
+                    return
+                if timed_out.is_set():
+                    ctl.add_elog(41822, "No data from the UdpUc device", "EGM CommTimeout")
+                    raise RapidError("41822 No data from the UdpUc device (EGM CommTimeout)")
+                if ctl.motion.egm is None:
+                    raise RapidError("EGM motion stopped (position deviation or halt)")
+                time.sleep(0.004)
+        finally:
+            ctl.egm_peer.end()
+            ctl.motion.egm_end()
+            ctl.set_signal(STOP_EGM, 0.0)
