@@ -1,0 +1,89 @@
+"""The report's figures (matplotlib, Agg): error vs velocity, error vs point count, tracked vs true path."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from lab.evaluation.metrics import RunResult
+
+_AXIS_NAMES = "xyz"
+
+
+def error_vs_velocity(results: Sequence[RunResult], path: Path) -> bool:
+    """One panel per stage: mean error per run (dots) and per velocity (line), one colour per phantom."""
+    runs = [r for r in results if r.meta.group == "protocol"]
+    if not runs:
+        return False
+    stages = sorted({r.meta.stage for r in runs}, key=["z", "xy", "xyz"].index)
+    fig, axes = plt.subplots(1, len(stages), figsize=(5 * len(stages), 4), squeeze=False)
+    for ax, stage in zip(axes[0], stages, strict=True):
+        by_phantom: dict[str, list[RunResult]] = defaultdict(list)
+        for r in runs:
+            if r.meta.stage == stage:
+                by_phantom[r.meta.phantom].append(r)
+        for phantom, rs in sorted(by_phantom.items()):
+            v = np.array([r.meta.velocity_mm_s for r in rs])
+            e = np.array([r.metrics.mean_error_mm for r in rs])
+            (line,) = ax.plot([], [], marker="o", label=phantom)
+            ax.scatter(v, e, color=line.get_color(), alpha=0.4, s=14)
+            vs = np.unique(v)
+            ax.plot(vs, [np.nanmean(e[v == x]) for x in vs], color=line.get_color(), marker="o")
+        ax.set_title(f"stage {stage}")
+        ax.set_xlabel("velocity (mm/s)")
+        ax.set_ylabel("mean error (mm)")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def error_vs_points(results: Sequence[RunResult], path: Path) -> bool:
+    """Mean error against the number of query points (the density sweep)."""
+    runs = [r for r in results if r.meta.group == "density"]
+    if not runs:
+        return False
+    fig, ax = plt.subplots(figsize=(6, 4))
+    n = np.array([r.meta.n_points for r in runs])
+    e = np.array([r.metrics.mean_error_mm for r in runs])
+    order = np.argsort(n)
+    ax.plot(n[order], e[order], marker="o")
+    ax.set_xscale("log")
+    ax.set_xlabel("number of query points")
+    ax.set_ylabel("mean error (mm)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def tracked_vs_true(result: RunResult, path: Path) -> bool:
+    """Displacement per moved axis over time, tracked against ground truth, for one run."""
+    p = result.paths
+    if len(p.t_s) == 0:
+        return False
+    axes_idx = result.meta.axes
+    fig, axes = plt.subplots(len(axes_idx), 1, figsize=(8, 2.4 * len(axes_idx)), squeeze=False)
+    t = p.t_s - p.t_s[0]
+    for ax, k in zip(axes[:, 0], axes_idx, strict=True):
+        ax.plot(t, p.truth_mm[:, k], label="robot", color="black", lw=1.2)
+        ax.plot(t, p.tracked_mm[:, k], label="tracked", color="tab:red", lw=0.9)
+        ax.set_ylabel(f"{_AXIS_NAMES[k]} (mm)")
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_title(f"{result.meta.run_id}: mean error {result.metrics.mean_error_mm:.2f} mm")
+    axes[0, 0].legend(loc="upper right")
+    axes[-1, 0].set_xlabel("time (s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True

@@ -1,0 +1,125 @@
+"""report.md: summary tables per stage/phantom/velocity, calibration residuals and the figures."""
+
+from __future__ import annotations
+
+import logging
+import re
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from lab.evaluation.metrics import RunResult
+from lab.report.figures import error_vs_points, error_vs_velocity, tracked_vs_true
+from protocol.calibration import CameraToRobot
+from protocol.io import atomic_write_text
+
+log = logging.getLogger(__name__)
+
+
+def _fmt(x: float) -> str:
+    return "n/a" if not np.isfinite(x) else f"{x:.3f}"
+
+
+def summary_table(results: Sequence[RunResult]) -> list[str]:
+    """Mean +/- std of the per-run mean error for each phantom, stage and velocity."""
+    cells: dict[tuple[str, str, float], list[float]] = defaultdict(list)
+    for r in results:
+        if r.meta.group == "protocol":
+            cells[(r.meta.phantom, r.meta.stage, r.meta.velocity_mm_s)].append(
+                r.metrics.mean_error_mm
+            )
+    lines = [
+        "| phantom | stage | velocity (mm/s) | runs | mean error (mm) | std across runs (mm) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for (phantom, stage, v), errs in sorted(cells.items()):
+        e = np.asarray(errs)
+        std = float(np.std(e, ddof=1)) if len(e) > 1 else float("nan")
+        lines.append(
+            f"| {phantom} | {stage} | {v:g} | {len(e)} | {_fmt(float(np.nanmean(e)))} | {_fmt(std)} |"
+        )
+    return lines
+
+
+def runs_table(results: Sequence[RunResult]) -> list[str]:
+    """Every run with its headline metrics."""
+    lines = [
+        "| run | stage | v (mm/s) | points | backend | mean (mm) | p95 (mm) | <=1 / 2 / 4 mm | valid frames |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        m = r.metrics
+        lines.append(
+            f"| {r.meta.run_id} | {r.meta.stage} | {r.meta.velocity_mm_s:g} | {r.meta.n_points} | "
+            f"{r.meta.backend} | {_fmt(m.mean_error_mm)} | {_fmt(m.p95_error_mm)} | "
+            f"{m.within_1mm:.0%} / {m.within_2mm:.0%} / {m.within_4mm:.0%} | {m.n_valid}/{m.n_frames} |"
+        )
+    return lines
+
+
+def calibration_table(calibrations: Sequence[CameraToRobot]) -> list[str]:
+    """Camera-to-robot residuals (train and held-out) per fit kind, with the paper's figure."""
+    lines = [
+        "| fit | train mean +/- std (mm) | held-out mean +/- std (mm) | held-out max (mm) | poses (train/held-out) |",
+        "|---|---|---|---|---|",
+        "| paper (affine) | | 0.124 +/- 0.062 | | 125 |",
+    ]
+    for c in calibrations:
+        tr, ho = c.train, c.held_out
+        if tr is None or ho is None:
+            continue
+        lines.append(
+            f"| {c.kind} | {tr.mean_mm:.4f} +/- {tr.std_mm:.4f} | {ho.mean_mm:.4f} +/- {ho.std_mm:.4f} "
+            f"| {ho.max_mm:.4f} | {tr.n}/{ho.n} |"
+        )
+    return lines
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text)
+
+
+def write_report(
+    results: Sequence[RunResult],
+    out_dir: Path,
+    calibrations: Sequence[CameraToRobot] = (),
+    skipped: Sequence[str] = (),
+    max_path_figures: int = 6,
+) -> Path:
+    """Write report.md and its PNG figures into `out_dir`; returns the report's path."""
+    out_dir = Path(out_dir)
+    fig_dir = out_dir / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    lines = ["# Tracking evaluation", "", f"Runs evaluated: {len(results)}."]
+    if skipped:
+        lines += ["", "Skipped (incomplete or unreadable):", ""] + [f"- {s}" for s in skipped]
+    lines += [
+        "",
+        "Metric: initial positions subtracted from both paths; mean Euclidean distance over the",
+        "axes the stage moved (z: z only; xy: x and y; xyz: all), robot frame, mm.",
+        "",
+        "## Summary",
+        "",
+        *summary_table(results),
+    ]
+    if error_vs_velocity(results, fig_dir / "error_vs_velocity.png"):
+        lines += ["", "![error vs velocity](figures/error_vs_velocity.png)"]
+    if error_vs_points(results, fig_dir / "error_vs_points.png"):
+        lines += ["", "## Point density", "", "![error vs points](figures/error_vs_points.png)"]
+    if calibrations:
+        lines += ["", "## Camera-to-robot calibration", "", *calibration_table(calibrations)]
+    lines += ["", "## Runs", "", *runs_table(results)]
+    shown = sorted(results, key=lambda r: (r.meta.stage, r.meta.velocity_mm_s))[:max_path_figures]
+    paths_lines = []
+    for r in shown:
+        name = f"path_{_slug(r.meta.run_id)}.png"
+        if tracked_vs_true(r, fig_dir / name):
+            paths_lines.append(f"![{r.meta.run_id}](figures/{name})")
+    if paths_lines:
+        lines += ["", "## Tracked vs true paths", "", *paths_lines]
+    report = out_dir / "report.md"
+    atomic_write_text(report, "\n".join(lines) + "\n")
+    log.info("report written to %s", report)
+    return report
