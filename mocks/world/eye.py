@@ -1,0 +1,81 @@
+"""One simulated camera: its rays on a coarse pixel grid, projection, and the coarse-to-full upsampling.
+
+Geometry is evaluated exactly on a grid every `STEP_PX` pixels (rays through the distorted lens) and
+interpolated bilinearly to full resolution; distortion, homography and the smooth relief vary slowly
+enough that the interpolation error stays far below 0.01 px.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+STEP_PX = 8
+
+
+def undistort_normalized(pix: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """Raw pixels (N, 2) -> ideal normalized image coordinates (N, 2), inverting OpenCV's model.
+
+    Newton iterations on the forward model give ~1e-12 accuracy, unlike cv2.undistortPoints' fixed
+    five fixed-point steps.
+    """
+    k1, k2, p1, p2 = D[:4]
+    k3 = D[4] if len(D) > 4 else 0.0
+    xd = (pix[:, 0] - K[0, 2] - K[0, 1] * (pix[:, 1] - K[1, 2]) / K[1, 1]) / K[0, 0]
+    yd = (pix[:, 1] - K[1, 2]) / K[1, 1]
+    x, y = xd.copy(), yd.copy()
+    for _ in range(20):
+        r2 = x * x + y * y
+        rad = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
+        drad = k1 + 2 * k2 * r2 + 3 * k3 * r2**2  # d rad / d r2
+        fx = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
+        fy = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
+        jxx = rad + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x
+        jxy = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y
+        jyx = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y
+        jyy = rad + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x
+        det = jxx * jyy - jxy * jyx
+        x = x - (jyy * fx - jxy * fy) / det
+        y = y - (-jyx * fx + jxx * fy) / det
+    return np.column_stack([x, y])
+
+
+class Eye:
+    """A camera of the stereo pair, with rays expressed in the left (reference) camera frame."""
+
+    def __init__(
+        self, K: np.ndarray, D: np.ndarray, R: np.ndarray, T: np.ndarray, size: tuple[int, int]
+    ):
+        self.K, self.D = K, D
+        self.rvec = cv2.Rodrigues(R)[0].ravel()
+        self.tvec = np.asarray(T, dtype=float).ravel()
+        self.size = size
+        w, h = size
+        xs = np.arange(0, w + STEP_PX, STEP_PX, dtype=float)
+        ys = np.arange(0, h + STEP_PX, STEP_PX, dtype=float)
+        self.grid_shape = (len(ys), len(xs))
+        gx, gy = np.meshgrid(xs, ys)
+        norm = undistort_normalized(np.column_stack([gx.ravel(), gy.ravel()]), K, D)
+        rays_eye = np.column_stack([norm, np.ones(len(norm))])
+        # X_eye = R X_ref + T  =>  rays in the reference frame are R^T d, from centre -R^T T.
+        self.rays = rays_eye @ R
+        self.centre = -R.T @ self.tvec
+        fx, fy = np.meshgrid(
+            np.arange(w, dtype=np.float32) / STEP_PX, np.arange(h, dtype=np.float32) / STEP_PX
+        )
+        self._up_map = cv2.convertMaps(fx, fy, cv2.CV_16SC2)
+        r = np.hypot((gx - K[0, 2]) / (w / 2), (gy - K[1, 2]) / (h / 2)) / np.sqrt(2)
+        self.radius = r.astype(np.float32)  # 0 at the principal point, ~1 in the corners
+        ix, iy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        self.identity = np.dstack([ix, iy])
+
+    def upsample(self, coarse: np.ndarray) -> np.ndarray:
+        """Bilinear interpolation of a coarse-grid array (grid shape, C channels) to full resolution."""
+        return cv2.remap(coarse, self._up_map[0], self._up_map[1], cv2.INTER_LINEAR)
+
+    def project(self, points_ref: np.ndarray) -> np.ndarray:
+        """Reference-frame 3D points (N, 3) -> raw pixel coordinates (N, 2) in this camera."""
+        img, _ = cv2.projectPoints(
+            points_ref.reshape(-1, 1, 3), self.rvec, self.tvec, self.K, self.D
+        )
+        return img.reshape(-1, 2)
