@@ -1,0 +1,161 @@
+"""The run folder: its layout, the manifest model and the JSON-lines record codecs.
+
+    RUN/manifest.json         RunManifest; `status: running` until a clean close
+    RUN/frames.jsonl          one line per stereo pair: FrameMeta + where its images are
+    RUN/left/seg_00000.avi    lossless video segments (HuffYUV, BGR, bit-exact), one folder per eye
+    RUN/right/seg_00000.avi
+    RUN/robot.jsonl           RobotSample per line
+    RUN/tracks.jsonl          TrackSample per line
+    RUN/events.jsonl          Event per line
+
+Every .jsonl file is append-only and flushed after each line; a reader ignores a torn last line.
+Video is cut into segments so a killed writer loses at most the unflushed tail of the last one.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from protocol.pose import Pose
+from protocol.records import Event, FrameMeta, RobotSample, TrackSample
+
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+FRAMES = "frames.jsonl"
+ROBOT = "robot.jsonl"
+TRACKS = "tracks.jsonl"
+EVENTS = "events.jsonl"
+EYES = ("left", "right")
+VIDEO_FOURCC = "HFYU"
+VIDEO_SUFFIX = ".avi"
+
+RunStatus = Literal["running", "complete", "aborted"]
+
+
+def segment_path(run_dir: Path, eye: str, segment: int) -> Path:
+    """Where segment `segment` of one eye lives."""
+    return run_dir / eye / f"seg_{segment:05d}{VIDEO_SUFFIX}"
+
+
+class VideoFormat(BaseModel):
+    """How the frames are stored."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    codec: str = VIDEO_FOURCC
+    container: str = VIDEO_SUFFIX.lstrip(".")
+    pixel_format: str = "bgr24"
+    width: int = 0
+    height: int = 0
+    fps: float = 30.0
+    segment_frames: int = 300
+
+
+class RunManifest(BaseModel):
+    """What a run is: who wrote it, with which versions, config and calibration, and how it ended."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    format_version: int = FORMAT_VERSION
+    run_id: str
+    status: RunStatus = "running"
+    reason: str = ""
+    created_utc: str
+    wall_minus_monotonic_s: float = Field(description="add to host-monotonic times for wall clock")
+    t_start_host_s: float
+    t_end_host_s: float | None = None
+    writer_pid: int
+    writer_host: str
+    versions: dict[str, str] = Field(default_factory=dict)
+    config: dict[str, Any] | None = None
+    calibration: dict[str, Any] | None = None
+    video: VideoFormat = Field(default_factory=VideoFormat)
+    counts: dict[str, int] = Field(default_factory=dict)
+    stats: dict[str, float] = Field(default_factory=dict)
+    notes: dict[str, Any] = Field(default_factory=dict)
+
+
+def _pose_to_list(pose: Pose) -> list[float]:
+    return [*pose.position_mm, *pose.quat_wxyz]
+
+
+def _pose_from_list(v: list[float]) -> Pose:
+    return Pose(tuple(v[:3]), tuple(v[3:7]))  # type: ignore[arg-type]
+
+
+def frame_line(meta: FrameMeta, segment: int, index: int) -> str:
+    """One frames.jsonl line."""
+    return json.dumps(
+        {
+            "seq": meta.seq,
+            "t_left_s": meta.t_left_s,
+            "t_right_s": meta.t_right_s,
+            "left_seq": meta.left_seq,
+            "right_seq": meta.right_seq,
+            "segment": segment,
+            "index": index,
+        }
+    )
+
+
+def parse_frame(d: dict[str, Any]) -> tuple[FrameMeta, int, int]:
+    """FrameMeta, segment and index of one frames.jsonl record."""
+    meta = FrameMeta(d["seq"], d["t_left_s"], d["t_right_s"], d["left_seq"], d["right_seq"])
+    return meta, int(d["segment"]), int(d["index"])
+
+
+def robot_line(s: RobotSample) -> str:
+    """One robot.jsonl line."""
+    return json.dumps(
+        {
+            "t_host_s": s.t_host_s,
+            "t_robot_s": s.t_robot_s,
+            "pose": _pose_to_list(s.pose),
+            "seq": s.seq,
+        }
+    )
+
+
+def parse_robot(d: dict[str, Any]) -> RobotSample:
+    """A RobotSample from one robot.jsonl record."""
+    return RobotSample(d["t_host_s"], d["t_robot_s"], _pose_from_list(d["pose"]), d["seq"])
+
+
+def track_line(s: TrackSample) -> str:
+    """One tracks.jsonl line (NaN positions stay NaN)."""
+    return json.dumps(
+        {
+            "frame_seq": s.frame_seq,
+            "t_s": s.t_s,
+            "position_mm": list(s.position_mm),
+            "n_inliers": s.n_inliers,
+            "n_points": s.n_points,
+            "latency_s": s.latency_s,
+        }
+    )
+
+
+def parse_track(d: dict[str, Any]) -> TrackSample:
+    """A TrackSample from one tracks.jsonl record."""
+    return TrackSample(
+        d["frame_seq"],
+        d["t_s"],
+        tuple(d["position_mm"]),
+        d["n_inliers"],
+        d["n_points"],
+        d["latency_s"],
+    )
+
+
+def event_line(e: Event) -> str:
+    """One events.jsonl line."""
+    return json.dumps({"t_host_s": e.t_host_s, "kind": e.kind, "detail": e.detail})
+
+
+def parse_event(d: dict[str, Any]) -> Event:
+    """An Event from one events.jsonl record."""
+    return Event(d["t_host_s"], d["kind"], d["detail"])

@@ -1,0 +1,128 @@
+"""Reads a run folder, complete or not: a run still marked running whose writer is gone is incomplete."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+import cv2
+import numpy as np
+
+from lab.recording import format as fmt
+from protocol.io import load_model
+from protocol.records import Event, FrameMeta, RobotSample, StereoFrame, TrackSample
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+ReadStatus = Literal["complete", "aborted", "incomplete", "recording"]
+
+
+def _writer_alive(manifest: fmt.RunManifest) -> bool:
+    if manifest.writer_host != socket.gethostname():
+        return False  # cannot tell from here; a copied run folder is judged by its status alone
+    try:
+        os.kill(manifest.writer_pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def read_jsonl(path: Path, parse: Callable[[dict[str, Any]], T]) -> list[T]:
+    """All whole records of a JSON-lines file; a torn last line (a killed writer) is skipped."""
+    if not path.exists():
+        return []
+    out: list[T] = []
+    lines = path.read_text(encoding="utf-8").split("\n")
+    for k, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            out.append(parse(json.loads(line)))
+        except (json.JSONDecodeError, KeyError, TypeError):
+            if k >= len(lines) - 2:
+                log.warning("%s: torn last line skipped", path)
+                break
+            raise
+    return out
+
+
+class RunReader:
+    """The records and frames of one run folder."""
+
+    def __init__(self, run_dir: str | os.PathLike[str]) -> None:
+        self.run_dir = Path(run_dir)
+        self.manifest = load_model(fmt.RunManifest, self.run_dir / fmt.MANIFEST)
+
+    @property
+    def status(self) -> ReadStatus:
+        """complete / aborted as closed; `recording` while its writer lives; else incomplete."""
+        if self.manifest.status != "running":
+            return self.manifest.status
+        return "recording" if _writer_alive(self.manifest) else "incomplete"
+
+    @property
+    def fps(self) -> float:
+        """The recorded frame rate."""
+        return self.manifest.video.fps
+
+    def frame_index(self) -> list[tuple[FrameMeta, int, int]]:
+        """Per logged pair: its timing, video segment and index in the segment."""
+        return read_jsonl(self.run_dir / fmt.FRAMES, fmt.parse_frame)
+
+    def robot(self) -> list[RobotSample]:
+        """Robot feedback in arrival order."""
+        return read_jsonl(self.run_dir / fmt.ROBOT, fmt.parse_robot)
+
+    def tracks(self) -> list[TrackSample]:
+        """3D track samples in order."""
+        return read_jsonl(self.run_dir / fmt.TRACKS, fmt.parse_track)
+
+    def events(self) -> list[Event]:
+        """Events in order."""
+        return read_jsonl(self.run_dir / fmt.EVENTS, fmt.parse_event)
+
+    def frames(self) -> Iterator[StereoFrame]:
+        """The recorded pairs, bit-exact, with their original timing; stops at a lost tail."""
+        index = self.frame_index()
+        caps: dict[str, cv2.VideoCapture] = {}
+        current = -1
+        try:
+            for meta, segment, _ in index:
+                if segment != current:
+                    for cap in caps.values():
+                        cap.release()
+                    caps = {e: self._open(e, segment) for e in fmt.EYES}
+                    current = segment
+                images: list[np.ndarray] = []
+                for eye in fmt.EYES:
+                    ok, image = caps[eye].read()
+                    if not ok:
+                        self._lost_tail(meta)
+                        return
+                    images.append(image)
+                yield StereoFrame(images[0], images[1], meta)
+        finally:
+            for cap in caps.values():
+                cap.release()
+
+    def _open(self, eye: str, segment: int) -> cv2.VideoCapture:
+        path = fmt.segment_path(self.run_dir, eye, segment)
+        cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+        if not cap.isOpened() and self.status == "complete":
+            raise OSError(f"{path}: cannot open the video segment of a complete run")
+        return cap
+
+    def _lost_tail(self, meta: FrameMeta) -> None:
+        if self.status == "complete":
+            raise OSError(f"{self.run_dir}: frame {meta.seq} is logged but missing from the video")
+        log.warning(
+            "%s: %s run ends at frame %d (unflushed tail lost)", self.run_dir, self.status, meta.seq
+        )

@@ -1,0 +1,228 @@
+"""Writes a run folder as the run happens: manifest first, then append-only, flushed records.
+
+Frames go through a bounded queue to one writer thread per eye (OpenCV's encoder releases the
+GIL, so the two eyes encode in parallel). A full queue either blocks the caller (offline use,
+exact recordings) or drops the pair and counts it (live use, capture must not stall).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import platform
+import queue
+import socket
+import threading
+import time
+from datetime import UTC, datetime
+from importlib import metadata
+from pathlib import Path
+from types import TracebackType
+from typing import Any, TextIO
+
+import cv2
+import numpy as np
+from pydantic import BaseModel
+
+from lab.recording import format as fmt
+from protocol.io import atomic_write_text
+from protocol.records import Event, RobotSample, StereoFrame, TrackSample
+
+log = logging.getLogger(__name__)
+
+_STOP = None
+
+
+def software_versions() -> dict[str, str]:
+    """Versions that decide how a run was produced."""
+    try:
+        ours = metadata.version("stereotap")
+    except metadata.PackageNotFoundError:
+        ours = "unknown"
+    return {
+        "stereotap": ours,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "opencv": cv2.__version__,
+    }
+
+
+class _EyeWriter:
+    """One eye's encoder thread: segments of lossless video, opened as frames arrive."""
+
+    def __init__(self, run_dir: Path, eye: str, fps: float, max_queue: int) -> None:
+        self.run_dir, self.eye, self.fps = run_dir, eye, fps
+        (run_dir / eye).mkdir(parents=True, exist_ok=True)
+        self.queue: queue.Queue[tuple[int, np.ndarray] | None] = queue.Queue(maxsize=max_queue)
+        self.error: BaseException | None = None
+        self.written = 0
+        self._thread = threading.Thread(target=self._run, name=f"record:{eye}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        writer: cv2.VideoWriter | None = None
+        current = -1
+        try:
+            while (item := self.queue.get()) is not _STOP:
+                segment, image = item
+                if segment != current:
+                    if writer is not None:
+                        writer.release()
+                    writer = self._open(segment, image)
+                    current = segment
+                writer.write(image)
+                self.written += 1
+        except BaseException as err:  # reported by the recorder on the next call
+            self.error = err
+            log.error("recording %s: writer stopped: %s", self.eye, err)
+            while self.queue.get() is not _STOP:  # keep draining so callers never block forever
+                pass
+        finally:
+            if writer is not None:
+                writer.release()
+
+    def _open(self, segment: int, image: np.ndarray) -> cv2.VideoWriter:
+        path = fmt.segment_path(self.run_dir, self.eye, segment)
+        h, w = image.shape[:2]
+        writer = cv2.VideoWriter(
+            str(path), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*fmt.VIDEO_FOURCC), self.fps, (w, h)
+        )
+        if not writer.isOpened():
+            raise OSError(f"cannot open {path} for {fmt.VIDEO_FOURCC} video")
+        return writer
+
+    def close(self) -> None:
+        self.queue.put(_STOP)
+        self._thread.join()
+
+
+class Recorder:
+    """A run being recorded; use as a context manager so every exit leaves a closed, marked run."""
+
+    def __init__(
+        self,
+        run_dir: str | os.PathLike[str],
+        fps: float,
+        config: BaseModel | None = None,
+        calibration: BaseModel | None = None,
+        segment_frames: int = 300,
+        max_queue_frames: int = 16,
+        block_when_full: bool = True,
+        notes: dict[str, Any] | None = None,
+    ) -> None:
+        self.run_dir = Path(run_dir)
+        if self.run_dir.exists() and any(self.run_dir.iterdir()):
+            raise FileExistsError(f"{self.run_dir} exists and is not empty")
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.block_when_full = block_when_full
+        self._segment_frames = segment_frames
+        self._lock = threading.Lock()
+        self._closed = False
+        self._counts = {"frames": 0, "dropped_frames": 0, "robot": 0, "tracks": 0, "events": 0}
+        now_s = time.monotonic()
+        self.manifest = fmt.RunManifest(
+            run_id=self.run_dir.name,
+            created_utc=datetime.now(UTC).isoformat(),
+            wall_minus_monotonic_s=time.time() - now_s,
+            t_start_host_s=now_s,
+            writer_pid=os.getpid(),
+            writer_host=socket.gethostname(),
+            versions=software_versions(),
+            config=None if config is None else config.model_dump(mode="json"),
+            calibration=None if calibration is None else calibration.model_dump(mode="json"),
+            video=fmt.VideoFormat(fps=fps, segment_frames=segment_frames),
+            notes=notes or {},
+        )
+        self._write_manifest()
+        self._files: dict[str, TextIO] = {
+            name: open(self.run_dir / name, "a", encoding="utf-8")  # noqa: SIM115 - closed in close()
+            for name in (fmt.FRAMES, fmt.ROBOT, fmt.TRACKS, fmt.EVENTS)
+        }
+        self._file_locks = {name: threading.Lock() for name in self._files}
+        self._eyes = [_EyeWriter(self.run_dir, eye, fps, max_queue_frames) for eye in fmt.EYES]
+
+    def _write_manifest(self) -> None:
+        atomic_write_text(self.run_dir / fmt.MANIFEST, self.manifest.model_dump_json(indent=2))
+
+    def _append(self, name: str, line: str, count: str) -> None:
+        if self._closed:
+            raise RuntimeError(f"recording {self.run_dir} is closed")
+        with self._file_locks[name]:
+            f = self._files[name]
+            f.write(line + "\n")
+            f.flush()
+            self._counts[count] += 1
+
+    def write_frame(self, frame: StereoFrame) -> bool:
+        """Queue one pair for encoding and log its timing; False when it was dropped (queue full)."""
+        for eye in self._eyes:
+            if eye.error is not None:
+                raise OSError(f"recording {eye.eye} failed: {eye.error}") from eye.error
+        with self._lock:
+            if not self.block_when_full and any(e.queue.full() for e in self._eyes):
+                self._counts["dropped_frames"] += 1
+                return False
+            n = self._counts["frames"]
+            if n == 0:
+                h, w = frame.left.shape[:2]
+                self.manifest.video.width, self.manifest.video.height = w, h
+                self._write_manifest()
+            segment, index = divmod(n, self._segment_frames)
+            for eye, image in zip(self._eyes, (frame.left, frame.right), strict=True):
+                eye.queue.put((segment, image))
+            self._append(fmt.FRAMES, fmt.frame_line(frame.meta, segment, index), "frames")
+        return True
+
+    def write_robot(self, sample: RobotSample) -> None:
+        """Append one robot feedback sample."""
+        self._append(fmt.ROBOT, fmt.robot_line(sample), "robot")
+
+    def write_track(self, sample: TrackSample) -> None:
+        """Append one 3D track sample."""
+        self._append(fmt.TRACKS, fmt.track_line(sample), "tracks")
+
+    def write_event(self, event: Event) -> None:
+        """Append one event."""
+        self._append(fmt.EVENTS, fmt.event_line(event), "events")
+
+    def close(
+        self,
+        status: fmt.RunStatus = "complete",
+        reason: str = "",
+        stats: dict[str, float] | None = None,
+    ) -> None:
+        """Finish the video files, then mark the run complete or aborted (with the reason)."""
+        if self._closed:
+            return
+        self.write_event(Event(time.monotonic(), "recording_closed", f"{status} {reason}".strip()))
+        self._closed = True
+        for eye in self._eyes:
+            eye.close()
+        for f in self._files.values():
+            f.close()
+        errors = [f"{e.eye}: {e.error}" for e in self._eyes if e.error is not None]
+        if errors and status == "complete":
+            status, reason = "aborted", "video writer failed: " + "; ".join(errors)
+        self.manifest.status = status
+        self.manifest.reason = reason
+        self.manifest.t_end_host_s = time.monotonic()
+        self.manifest.counts = dict(self._counts)
+        self.manifest.stats = dict(stats or {})
+        self._write_manifest()
+        log.info("recording %s closed: %s %s", self.run_dir, status, reason)
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if exc is None:
+            self.close("complete")
+        elif isinstance(exc, KeyboardInterrupt):
+            self.close("aborted", "interrupted")
+        else:
+            self.close("aborted", f"{type(exc).__name__}: {exc}")

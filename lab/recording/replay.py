@@ -1,0 +1,156 @@
+"""Replay drivers that reproduce a recorded run exactly, and offline re-tracking of a run.
+
+ReplayStereoCamera is a StereoCamera that yields the recorded pairs with their recorded timing;
+ReplayRobotFeedback gives the recorded feedback samples and the pose at any host time.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from drivers.cameras.errors import StreamEndedError
+from drivers.cameras.pairing import PairingStats
+from lab.recording import format as fmt
+from lab.recording.reader import RunReader
+from protocol.calibration import StereoCalibration
+from protocol.errors import ConfigError
+from protocol.io import atomic_write_text
+from protocol.pose import Pose
+from protocol.records import RobotSample, StereoFrame, TrackSample
+from tracking.geometry import StereoGeometry
+
+log = logging.getLogger(__name__)
+
+
+class ReplayStereoCamera:
+    """The recorded pairs, in order, as a StereoCamera (optionally paced at the recorded times)."""
+
+    def __init__(self, run_dir: str | os.PathLike[str], paced: bool = False) -> None:
+        self._reader = RunReader(run_dir)
+        self.fps = self._reader.fps
+        self.paced = paced
+        self._frames = self._reader.frames()
+        self._pairs = 0
+        self._start: tuple[float, float] | None = None
+
+    def read(self, timeout_s: float | None = None) -> StereoFrame:
+        """The next recorded pair; StreamEndedError after the last one."""
+        try:
+            frame = next(self._frames)
+        except StopIteration:
+            raise StreamEndedError(f"{self._reader.run_dir}: end of recording") from None
+        if self.paced:
+            if self._start is None:
+                self._start = (time.monotonic(), frame.meta.t_s)
+            due = self._start[0] + frame.meta.t_s - self._start[1]
+            time.sleep(max(due - time.monotonic(), 0.0))
+        self._pairs += 1
+        return frame
+
+    def stats(self) -> PairingStats:
+        """Pairs replayed so far (the live statistics are in the manifest)."""
+        return PairingStats(pairs=self._pairs)
+
+    def close(self) -> None:
+        """Stop replaying."""
+        self._frames.close()
+
+
+class ReplayRobotFeedback:
+    """The recorded robot feedback: the samples, and the pose at any host time (interpolated)."""
+
+    def __init__(self, run_dir: str | os.PathLike[str]) -> None:
+        self.samples: list[RobotSample] = RunReader(run_dir).robot()
+        if not self.samples:
+            raise ValueError(f"{run_dir}: no robot feedback recorded")
+        self._t = np.array([s.t_host_s for s in self.samples])
+        self._p = np.array([s.pose.position_mm for s in self.samples])
+
+    def __iter__(self) -> Iterator[RobotSample]:
+        return iter(self.samples)
+
+    def actual_pose_at(self, t_s: float) -> Pose:
+        """Linearly interpolated position (orientation of the nearest earlier sample)."""
+        k = int(np.clip(np.searchsorted(self._t, t_s, side="right") - 1, 0, len(self._t) - 1))
+        p = [float(np.interp(t_s, self._t, self._p[:, i])) for i in range(3)]
+        return Pose.from_position(np.asarray(p), self.samples[k].pose.quat_wxyz)
+
+
+class FrameTracker(Protocol):
+    """What re-tracking needs from a 3D tracker: stereo frames in, track samples out."""
+
+    def update(self, frame: StereoFrame) -> list[TrackSample]: ...
+
+    def flush(self) -> list[TrackSample]: ...
+
+
+TrackerFactory = Callable[[str, StereoGeometry | None], FrameTracker]
+
+
+def build_tracker(backend: str, geometry: StereoGeometry | None) -> FrameTracker:
+    """The project's 3D tracker for `backend` on the run's calibration."""
+    try:
+        from tracking.tracker3d import build_tracker3d  # type: ignore[import-not-found]
+    except ImportError as err:
+        raise ConfigError(f"--backend {backend}: the 3D tracker is not available ({err})") from err
+    if geometry is None:
+        raise ConfigError("the run has no stereo calibration in its manifest; cannot track in 3D")
+    return build_tracker3d(backend, geometry)  # type: ignore[no-any-return]
+
+
+def run_geometry(reader: RunReader) -> StereoGeometry | None:
+    """The stereo geometry of the calibration the run was recorded with."""
+    if reader.manifest.calibration is None:
+        return None
+    return StereoGeometry(StereoCalibration.model_validate(reader.manifest.calibration))
+
+
+def retrack(
+    run_dir: str | os.PathLike[str],
+    backend: str,
+    out_dir: str | os.PathLike[str],
+    make_tracker: TrackerFactory = build_tracker,
+) -> list[TrackSample]:
+    """Re-track a recorded run offline with `backend`; writes OUT/tracks.jsonl and OUT/retrack.json."""
+    reader = RunReader(run_dir)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tracker = make_tracker(backend, run_geometry(reader))
+    camera = ReplayStereoCamera(run_dir)
+    samples: list[TrackSample] = []
+    t0 = time.perf_counter()
+    with open(out / fmt.TRACKS, "w", encoding="utf-8") as f:
+        try:
+            while True:
+                try:
+                    frame = camera.read()
+                except StreamEndedError:
+                    break
+                new = tracker.update(frame)
+                new_lines = "".join(fmt.track_line(s) + "\n" for s in new)
+                f.write(new_lines)
+                samples += new
+            rest = tracker.flush()
+            f.write("".join(fmt.track_line(s) + "\n" for s in rest))
+            samples += rest
+        finally:
+            camera.close()
+    summary = {
+        "source_run": str(Path(run_dir).resolve()),
+        "source_status": reader.status,
+        "backend": backend,
+        "frames": camera.stats().pairs,
+        "tracks": len(samples),
+        "elapsed_s": time.perf_counter() - t0,
+    }
+    atomic_write_text(out / "retrack.json", json.dumps(summary, indent=2))
+    log.info("re-tracked %s: %d frames, %d samples", run_dir, summary["frames"], len(samples))
+    return samples

@@ -1,0 +1,142 @@
+"""Run folders: bit-exact round trip, abort marking, torn lines, and a writer killed with SIGKILL."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.cameras import iter_frames
+from lab.recording import Recorder, RunReader
+from lab.recording.replay import ReplayRobotFeedback, ReplayStereoCamera
+from protocol.pose import Pose
+from protocol.records import Event, FrameMeta, RobotSample, StereoFrame, TrackSample
+from protocol.rig import RigConfig
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def noisy_pair(k: int, rng: np.random.Generator) -> StereoFrame:
+    left = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    right = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    return StereoFrame(left, right, FrameMeta(k, k / 30, k / 30 + 0.001, k, k))
+
+
+def test_round_trip_is_bit_exact_across_segments(tmp_path):
+    rng = np.random.default_rng(0)
+    sent = [noisy_pair(k, rng) for k in range(25)]
+    with Recorder(tmp_path / "run", fps=30, config=RigConfig(), segment_frames=10) as rec:
+        for f in sent:
+            assert rec.write_frame(f)
+        for k in range(100):
+            rec.write_robot(
+                RobotSample(k / 250, k / 250 + 5.0, Pose.from_position(np.array([k, 0, 1.0])), k)
+            )
+        rec.write_track(TrackSample(3, 0.1, (1.0, float("nan"), 3.0), 0, 9, {"stereo": 0.01}))
+        rec.write_event(Event(0.5, "fault", "test"))
+    reader = RunReader(tmp_path / "run")
+    assert reader.status == "complete"
+    assert reader.manifest.config["rig"] == "mock"
+    assert reader.manifest.counts["frames"] == 25
+    assert sorted(p.name for p in (tmp_path / "run" / "left").iterdir()) == [
+        "seg_00000.avi",
+        "seg_00001.avi",
+        "seg_00002.avi",
+    ]
+    got = list(reader.frames())
+    assert len(got) == 25
+    for a, b in zip(sent, got, strict=True):
+        assert np.array_equal(a.left, b.left) and np.array_equal(a.right, b.right)
+        assert a.meta == b.meta
+    assert reader.robot()[42].pose.position_mm == (42.0, 0.0, 1.0)
+    track = reader.tracks()[0]
+    assert np.isnan(track.position_mm[1]) and track.latency_s == {"stereo": 0.01}
+    assert [e.kind for e in reader.events()] == ["fault", "recording_closed"]
+    replay = ReplayStereoCamera(tmp_path / "run")
+    assert [f.meta for f in iter_frames(replay)] == [f.meta for f in sent]
+    feedback = ReplayRobotFeedback(tmp_path / "run")
+    assert feedback.actual_pose_at(10.5 / 250).position_mm[0] == pytest.approx(10.5)
+
+
+def test_exception_marks_run_aborted_with_reason(tmp_path):
+    rng = np.random.default_rng(1)
+    with pytest.raises(RuntimeError), Recorder(tmp_path / "run", fps=30) as rec:
+        rec.write_frame(noisy_pair(0, rng))
+        raise RuntimeError("lost feedback")
+    reader = RunReader(tmp_path / "run")
+    assert reader.status == "aborted"
+    assert "lost feedback" in reader.manifest.reason
+    assert len(list(reader.frames())) == 1
+
+
+def test_refuses_to_overwrite_a_run(tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "x").write_text("")
+    with pytest.raises(FileExistsError):
+        Recorder(tmp_path / "run", fps=30)
+
+
+def test_dropping_recorder_counts_drops_when_queue_full(tmp_path):
+    rng = np.random.default_rng(2)
+    big = StereoFrame(
+        *(rng.integers(0, 256, (720, 1280, 3), dtype=np.uint8) for _ in range(2)),
+        FrameMeta(0, 0.0, 0.0),
+    )
+    with Recorder(tmp_path / "run", fps=30, max_queue_frames=1, block_when_full=False) as rec:
+        accepted = sum(rec.write_frame(big) for _ in range(20))
+    reader = RunReader(tmp_path / "run")
+    assert 1 <= accepted < 20
+    assert reader.manifest.counts["dropped_frames"] == 20 - accepted
+    assert len(list(reader.frames())) == accepted
+
+
+WRITER = textwrap.dedent(
+    """
+    import sys, numpy as np
+    from lab.recording import Recorder
+    from protocol.pose import Pose
+    from protocol.records import FrameMeta, RobotSample, StereoFrame
+    rec = Recorder(sys.argv[1], fps=30, segment_frames=20)
+    k = 0
+    while True:
+        img = np.full((48, 64, 3), k % 256, np.uint8)
+        rec.write_frame(StereoFrame(img, img.copy(), FrameMeta(k, k / 30, k / 30)))
+        for j in range(8):
+            rec.write_robot(RobotSample(k / 30 + j / 250, 0.0, Pose.from_position(np.zeros(3)), 8 * k + j))
+        if k == 60:
+            print("ready", flush=True)
+        k += 1
+    """
+)
+
+
+def test_writer_killed_with_sigkill_leaves_readable_incomplete_run(tmp_path):
+    run = tmp_path / "run"
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", WRITER, str(run)], stdout=subprocess.PIPE, env=env, cwd=REPO
+    )
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == b"ready"
+        time.sleep(0.2)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    reader = RunReader(run)
+    assert json.loads((run / "manifest.json").read_text())["status"] == "running"
+    assert reader.status == "incomplete"
+    logged = reader.frame_index()
+    frames = list(reader.frames())
+    assert len(logged) > 60
+    assert len(frames) >= 40  # at most the unflushed tail of the last segment is lost
+    assert all(f.left[0, 0, 0] == f.meta.seq % 256 for f in frames)
+    assert len(reader.robot()) >= 8 * 60
