@@ -1,0 +1,161 @@
+"""MockURController: start/stop the mock UR controller process and flip its fault switches."""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import threading
+from types import TracebackType
+
+import numpy as np
+
+from mocks.ur.history import ActualPoseHistory, PoseRing
+from mocks.ur.motion import ArmLimits
+from mocks.ur.server import ControllerSettings, run_controller
+from protocol.pose import Pose, matrix_to_rotvec
+
+DEFAULT_POSE = Pose((400.0, 0.0, 300.0), (0.0, 1.0, 0.0, 0.0))  # tool pointing down
+
+
+def _pose_to_ur(pose: Pose) -> tuple[float, ...]:
+    p = pose.position / 1000.0
+    return (*map(float, p), *map(float, matrix_to_rotvec(pose.rotation())))
+
+
+class MockURController:
+    """A mock UR e-Series controller on `host` (a loopback address of its own), as a subprocess.
+
+    Use as a context manager. The fault switches block until the controller has applied them.
+    """
+
+    def __init__(
+        self,
+        host: str = "127.0.0.2",
+        *,
+        cycle_hz: float = 500.0,
+        initial_pose: Pose = DEFAULT_POSE,
+        limits: ArmLimits | None = None,
+        history_s: float = 120.0,
+        startup_timeout_s: float = 15.0,
+    ):
+        if not host.startswith("127."):
+            raise ValueError(f"the mock binds loopback addresses only, not {host!r}")
+        self.host = host
+        self.settings = ControllerSettings(
+            host=host,
+            cycle_hz=cycle_hz,
+            initial_pose=_pose_to_ur(initial_pose),
+            limits=limits or ArmLimits(),
+        )
+        self._history_rows = int(history_s * cycle_hz)
+        self._startup_timeout_s = startup_timeout_s
+        self._proc: mp.process.BaseProcess | None = None
+        self._conn: mp.connection.Connection | None = None
+        self._ring: PoseRing | None = None
+        self._lock = threading.Lock()
+
+    def start(self) -> MockURController:
+        """Spawn the controller process and wait until its ports are bound."""
+        ctx = mp.get_context("spawn")
+        self._ring = PoseRing.create(self._history_rows)
+        parent, child = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=run_controller,
+            args=(self.settings, self._ring.name, child),
+            name=f"mock-ur-{self.host}",
+            daemon=True,
+        )
+        self._proc.start()
+        child.close()
+        self._conn = parent
+        if not parent.poll(self._startup_timeout_s):
+            self.stop()
+            raise RuntimeError(f"mock UR controller on {self.host} did not start in time")
+        status, detail = parent.recv()
+        if status != "ready":
+            self.stop()
+            raise RuntimeError(f"mock UR controller on {self.host} failed: {detail}")
+        return self
+
+    def stop(self) -> None:
+        """Shut the process down and free the pose history."""
+        if self._proc is not None:
+            if self._proc.is_alive() and self._conn is not None:
+                with contextlib.suppress(OSError, EOFError, RuntimeError):
+                    self._call("shutdown")
+            self._proc.join(timeout=5.0)
+            if self._proc.is_alive():
+                self._proc.terminate()
+                self._proc.join(timeout=2.0)
+            self._proc = None
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+        if self._ring is not None:
+            self._ring.close()
+            self._ring = None
+
+    def __enter__(self) -> MockURController:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
+
+    def _call(self, cmd: str, timeout_s: float = 5.0) -> object:
+        with self._lock:
+            if self._conn is None:
+                raise RuntimeError("mock UR controller is not running")
+            self._conn.send((cmd,))
+            if not self._conn.poll(timeout_s):
+                raise RuntimeError(f"mock UR controller did not answer {cmd!r}")
+            status, value = self._conn.recv()
+        if status != "ok":
+            raise RuntimeError(str(value))
+        return value
+
+    # ---- fault switches ------------------------------------------------------------------
+
+    def protective_stop(self) -> None:
+        """Trigger a protective stop: the arm brakes, the control program is aborted."""
+        self._call("protective_stop")
+
+    def clear_faults(self) -> None:
+        """Release the protective stop (as 'unlock protective stop' on the dashboard)."""
+        self._call("clear_faults")
+
+    def cut_link(self) -> None:
+        """Lose the network: all connections end, new ones are dropped, the arm stops."""
+        self._call("cut_link")
+
+    def restore_link(self) -> None:
+        """Accept connections again."""
+        self._call("restore_link")
+
+    def state(self) -> dict[str, object]:
+        """Pose vector (m, rotvec), motion mode, speed, program/safety/link state."""
+        return self._call("state")  # type: ignore[return-value]
+
+    # ---- ground truth --------------------------------------------------------------------
+
+    @property
+    def history(self) -> ActualPoseHistory:
+        """Read access to the actual TCP pose history (host time.monotonic clock)."""
+        if self._ring is None:
+            raise RuntimeError("mock UR controller is not running")
+        return ActualPoseHistory(self._ring)
+
+    def actual_pose_at(self, t_s: float) -> Pose:
+        """The arm's actual TCP pose (mm, robot base frame) at host time `t_s`."""
+        return self.history.actual_pose_at(t_s)
+
+    def actual_position_mm(self) -> np.ndarray:
+        """The latest recorded TCP position (mm)."""
+        rows = self.history.samples()
+        if len(rows) == 0:
+            raise LookupError("no pose recorded yet")
+        return rows[-1, 1:4].copy()

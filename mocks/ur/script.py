@@ -1,0 +1,129 @@
+"""The ur_rtde control script, emulated: the register handshake and the commands the lab uses.
+
+ur_rtde writes a command id into input_int_register_0 and its arguments into the input double
+and int registers; the script answers on output_int_register_0 with 1 (ready) and 2 (done).
+Realtime commands (servoL, speedL, ...) only re-signal ready; the others signal done when their
+motion has finished, and ready again once the client clears the command.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from mocks.ur.motion import CartesianArm
+
+log = logging.getLogger(__name__)
+
+READY = 1
+DONE = 2
+
+MOVEL = 3
+SPEEDL = 10
+SPEED_STOP = 15
+SERVO_STOP = 16
+SERVOL = 24
+PROTECTIVE_STOP = 31
+STOPL = 33
+STOPJ = 34
+STOP_SCRIPT = 255
+_REALTIME = {6, 9, 10, 11, 24, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71}
+
+
+class ControlScript:
+    """State of the emulated `rtde_control` program on the controller."""
+
+    def __init__(self, arm: CartesianArm):
+        self.arm = arm
+        self.running = False
+        self.inputs: dict[str, object] = {}
+        self.outputs: dict[str, object] = {}
+        self.target_pose: list[float] | None = None
+        self.protective_stop_requested = False
+        self._input_seq = 0
+        self._servo_seq = -1
+        self._executing = False
+        self._waiting_for_rest = False
+
+    def _int(self, n: int) -> int:
+        return int(self.inputs.get(f"input_int_register_{n}", 0))  # type: ignore[call-overload]
+
+    def _float(self, n: int) -> float:
+        return float(self.inputs.get(f"input_double_register_{n}", 0.0))  # type: ignore[arg-type]
+
+    def _floats(self, first: int, n: int) -> list[float]:
+        return [self._float(first + k) for k in range(n)]
+
+    def write_inputs(self, values: dict[str, object]) -> None:
+        """An RTDE data package from a client updated these input registers."""
+        self.inputs.update(values)
+        self._input_seq += 1
+
+    def start(self) -> None:
+        """The uploaded script starts: it signals ready."""
+        self.running = True
+        self._executing = False
+        self._waiting_for_rest = False
+        self.outputs["output_int_register_0"] = READY
+
+    def end(self) -> None:
+        """The program stops (stopScript, dashboard stop, protective stop, lost link)."""
+        self.running = False
+        self._executing = False
+        self._waiting_for_rest = False
+        self.outputs["output_int_register_0"] = 0
+
+    def cycle(self) -> None:
+        """One pass of the script's main loop."""
+        if not self.running:
+            return
+        cmd = self._int(0)
+        if cmd in _REALTIME:
+            self._process(cmd)
+            self.outputs["output_int_register_0"] = READY
+        elif cmd == 0:
+            self._executing = False
+            self._waiting_for_rest = False
+            self.outputs["output_int_register_0"] = READY
+        else:
+            if not self._executing:
+                self._executing = True
+                self._process(cmd)
+            if self._waiting_for_rest and not self.arm.moving:
+                self._waiting_for_rest = False
+                self.outputs["output_int_register_0"] = DONE
+
+    def _done_now(self) -> None:
+        self.outputs["output_int_register_0"] = DONE
+
+    def _process(self, cmd: int) -> None:
+        if cmd == MOVEL:
+            target = self._floats(0, 6)
+            self.target_pose = target
+            self.arm.move_linear(target, self._float(6), self._float(7))
+            if self._int(1) == 1:
+                self._done_now()
+            else:
+                self._waiting_for_rest = True
+        elif cmd == SERVOL:
+            if self._input_seq != self._servo_seq:
+                self._servo_seq = self._input_seq
+                target = self._floats(0, 6)
+                self.target_pose = target
+                self.arm.servo(target, self._float(8), self._float(9), self._float(10))
+        elif cmd == SPEEDL:
+            self.arm.speed(self._floats(0, 6), self._float(6), self._float(7))
+        elif cmd in (STOPL, STOPJ, SERVO_STOP, SPEED_STOP):
+            self.arm.stop(self._float(0))
+            self.target_pose = None
+            if cmd in (STOPL, STOPJ) and self._int(1) == 1:
+                self._done_now()
+            else:
+                self._waiting_for_rest = True
+        elif cmd == PROTECTIVE_STOP:
+            self.protective_stop_requested = True
+            self._done_now()
+        elif cmd == STOP_SCRIPT:
+            self.end()
+        else:
+            log.warning("control script command %d is not emulated; signalling done", cmd)
+            self._done_now()
