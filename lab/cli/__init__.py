@@ -19,7 +19,7 @@ app = typer.Typer(
 )
 
 # Each module defines `register(app: typer.Typer) -> None`.
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("lab.cli.calibration", "lab.cli.evaluate")
 
 
 @app.callback()

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from protocol.plan import RunSpec
 from protocol.records import RobotSample, TrackSample
 from protocol.trajectory import STAGE_AXES, Stage
 
@@ -65,3 +66,19 @@ class RunData:
             np.array([s.t_host_s for s in robot], dtype=float),
             np.array([s.pose.position_mm for s in robot], dtype=float).reshape(-1, 3),
         )
+
+
+def run_meta_from_spec(spec: RunSpec, backend: str, complete: bool = True) -> RunMeta:
+    """The evaluation metadata of a planned run (what the runner stores in the manifest's notes)."""
+    traj = spec.trajectory
+    return RunMeta(
+        run_id=spec.run_id,
+        phantom=spec.phantom,
+        stage=traj.stage,
+        velocity_mm_s=traj.speed_mm_s,
+        trajectory=f"r{spec.repetition}-s{traj.seed}",
+        n_points=spec.grid_size * spec.grid_size,
+        backend=backend,
+        group=spec.group,
+        complete=complete,
+    )

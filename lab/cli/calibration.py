@@ -1,0 +1,48 @@
+"""`stereotap calibrate-stereo`: stereo calibration from a folder of left*/right* image pairs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from lab.calibration.board import Board
+from lab.calibration.stereo import calibrate_stereo_images
+from protocol.io import atomic_write_text
+
+
+def calibrate_stereo(
+    images: Annotated[Path, typer.Option("--images", help="folder of left*/right* image pairs")],
+    pattern: Annotated[str, typer.Option("--pattern", help="inner corners COLSxROWS, e.g. 9x6")],
+    square: Annotated[float, typer.Option("--square", help="square size (mm)")],
+    out: Annotated[Path, typer.Option("--out", help="calibration file (.yaml/.yml/.xml/.json)")],
+    max_view_rms_px: Annotated[
+        float, typer.Option("--max-view-rms", help="reject views above this reprojection RMS (px)")
+    ] = 1.0,
+) -> None:
+    """Calibrate both cameras and the stereo pose; write the calibration and a summary beside it."""
+    board = Board.parse(pattern, square)
+    result = calibrate_stereo_images(
+        images,
+        board,
+        max_view_rms_px=max_view_rms_px,
+        progress=lambda i, n: print(f"\rdetecting {i}/{n}", end="", flush=True),
+    )
+    print()
+    result.calibration.save(out)
+    summary = out.with_name(f"{out.stem}_summary.md")
+    atomic_write_text(summary, result.summary_markdown())
+    for view in result.views:
+        if not view.used:
+            print(f"rejected {view.name}: {view.reason}")
+    cal = result.calibration
+    print(
+        f"{result.n_used}/{len(result.views)} views, RMS {cal.rms_px:.4f} px, "
+        f"baseline {cal.baseline_mm:.4f} mm -> {out} ({summary.name})"
+    )
+
+
+def register(app: typer.Typer) -> None:
+    """Add the calibrate-stereo command."""
+    app.command("calibrate-stereo")(calibrate_stereo)

@@ -1,0 +1,61 @@
+"""`stereotap evaluate`: results.csv and report.md from run folders."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from lab.evaluation.batch import load_and_evaluate
+from lab.evaluation.results import write_results_csv
+from lab.report.markdown import write_report
+from protocol.calibration import CameraToRobot
+from protocol.errors import ConfigError
+
+
+def _find_calibration(dirs: list[Path]) -> Path:
+    for d in dirs:
+        for candidate in (d / "camera_to_robot.json", d.parent / "camera_to_robot.json"):
+            if candidate.exists():
+                return candidate
+    raise ConfigError("no camera_to_robot.json next to the runs; pass --calibration")
+
+
+def evaluate(
+    dirs: Annotated[list[Path], typer.Argument(help="run folders, or folders that contain them")],
+    out: Annotated[Path, typer.Option("--out", help="where results.csv and report.md go")] = Path(
+        "evaluation"
+    ),
+    calibration: Annotated[
+        Path | None,
+        typer.Option(
+            "--calibration", help="camera_to_robot.json (default: found next to the runs)"
+        ),
+    ] = None,
+    latency_s: Annotated[
+        float, typer.Option("--latency-s", help="video-to-robot latency to apply (s)")
+    ] = 0.0,
+    estimate_latency: Annotated[
+        bool, typer.Option("--estimate-latency", help="estimate each run's latency instead")
+    ] = False,
+    include_incomplete: Annotated[
+        bool, typer.Option("--include-incomplete", help="also evaluate runs that did not finish")
+    ] = False,
+) -> None:
+    """Measure tracked against robot paths; write results.csv, report.md and figures."""
+    cal_path = calibration or _find_calibration(dirs)
+    cam_to_robot = CameraToRobot.load(cal_path)
+    results, skipped = load_and_evaluate(
+        dirs, cam_to_robot, None if estimate_latency else latency_s, include_incomplete
+    )
+    for s in skipped:
+        print(f"warning: skipped {s}")
+    write_results_csv(results, out / "results.csv")
+    report = write_report(results, out, [cam_to_robot], skipped)
+    print(f"{len(results)} runs evaluated -> {out / 'results.csv'}, {report}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the evaluate command."""
+    app.command("evaluate")(evaluate)

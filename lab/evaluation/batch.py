@@ -1,0 +1,60 @@
+"""Evaluate many run folders: load, skip the incomplete ones (unless asked), measure each."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+from lab.evaluation.loader import find_run_dirs, load_run
+from lab.evaluation.metrics import RunResult, estimate_latency_s, evaluate_run
+from lab.evaluation.run import RunData
+from protocol.calibration import CameraToRobot
+from protocol.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+
+def evaluate_runs(
+    runs: Sequence[RunData],
+    cam_to_robot: CameraToRobot,
+    video_latency_s: float | None = 0.0,
+    include_incomplete: bool = False,
+) -> tuple[list[RunResult], list[str]]:
+    """Results for the complete runs (all with `include_incomplete`) and the ids skipped.
+
+    `video_latency_s=None` estimates each run's latency by minimising its error (reported in
+    the results' `video_latency_s` column); a number applies that offset to every run.
+    """
+    results, skipped = [], []
+    for run in runs:
+        if not run.meta.complete and not include_incomplete:
+            skipped.append(f"{run.meta.run_id} (incomplete)")
+            continue
+        lat = estimate_latency_s(run, cam_to_robot) if video_latency_s is None else video_latency_s
+        metrics, paths = evaluate_run(run, cam_to_robot, lat)
+        results.append(RunResult(run.meta, metrics, paths))
+    if skipped:
+        log.warning("skipped %d incomplete runs: %s", len(skipped), ", ".join(skipped))
+    return results, skipped
+
+
+def load_and_evaluate(
+    paths: Sequence[Path],
+    cam_to_robot: CameraToRobot,
+    video_latency_s: float | None = 0.0,
+    include_incomplete: bool = False,
+) -> tuple[list[RunResult], list[str]]:
+    """Evaluate every run folder under `paths`; unreadable runs are skipped and listed too."""
+    runs, unreadable = [], []
+    dirs = find_run_dirs(list(paths))
+    if not dirs:
+        raise ConfigError(f"no run folders (with manifest.json) in {', '.join(map(str, paths))}")
+    for d in dirs:
+        try:
+            runs.append(load_run(d))
+        except (ConfigError, ValueError, KeyError) as err:
+            log.warning("cannot evaluate %s: %s", d, err)
+            unreadable.append(f"{d.name} (unreadable: {err})")
+    results, skipped = evaluate_runs(runs, cam_to_robot, video_latency_s, include_incomplete)
+    return results, unreadable + skipped

@@ -1,0 +1,98 @@
+"""Read a run folder (the recording layout: manifest.json, robot.jsonl, tracks.jsonl) into RunData.
+
+The evaluation metadata lives in the manifest's `notes.run_meta` (the fields of RunMeta, see
+`run_meta_from_spec`); a run whose manifest status is not `complete` loads as incomplete.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+from lab.evaluation.run import RunData, RunMeta
+from protocol.errors import ConfigError
+from protocol.pose import Pose
+from protocol.records import RobotSample, TrackSample
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "manifest.json"
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    """Records of an append-only JSON-lines file; a torn last line (killed writer) is ignored."""
+    if not path.exists():
+        return []
+    lines = path.read_text(encoding="utf-8").splitlines()
+    out = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:
+                log.warning("%s: ignoring a torn last line", path)
+                continue
+            raise ConfigError(f"{path}:{i + 1}: not valid JSON") from None
+    return out
+
+
+def find_run_dirs(paths: list[Path]) -> list[Path]:
+    """Each path that is a run folder, or the run folders directly inside it."""
+    out: list[Path] = []
+    for p in paths:
+        if (p / MANIFEST).exists():
+            out.append(p)
+        elif p.is_dir():
+            out.extend(sorted(d for d in p.iterdir() if (d / MANIFEST).exists()))
+        else:
+            raise ConfigError(f"{p}: not a run folder or a folder of runs")
+    return out
+
+
+def _meta(manifest: dict[str, Any], run_dir: Path) -> RunMeta:
+    notes = manifest.get("notes") or {}
+    data = notes.get("run_meta")
+    if not isinstance(data, dict):
+        raise ConfigError(f"{run_dir / MANIFEST}: notes.run_meta: missing (run metadata)")
+    known = {f.name for f in fields(RunMeta)}
+    try:
+        meta = RunMeta(**{k: v for k, v in data.items() if k in known})
+    except TypeError as err:
+        raise ConfigError(f"{run_dir / MANIFEST}: notes.run_meta: {err}") from None
+    complete = manifest.get("status") == "complete" and meta.complete
+    return RunMeta(
+        **{**{f.name: getattr(meta, f.name) for f in fields(RunMeta)}, "complete": complete}
+    )
+
+
+def load_run(run_dir: Path) -> RunData:
+    """The run's tracked and robot samples with its metadata."""
+    run_dir = Path(run_dir)
+    try:
+        manifest = json.loads((run_dir / MANIFEST).read_text(encoding="utf-8"))
+    except (FileNotFoundError, json.JSONDecodeError) as err:
+        raise ConfigError(f"{run_dir / MANIFEST}: unreadable manifest: {err}") from None
+    meta = _meta(manifest, run_dir)
+    robot = [
+        RobotSample(
+            d["t_host_s"],
+            d["t_robot_s"],
+            Pose(tuple(d["pose"][:3]), tuple(d["pose"][3:7])),
+            d.get("seq", 0),
+        )
+        for d in read_jsonl(run_dir / "robot.jsonl")
+    ]
+    tracks = [
+        TrackSample(
+            d["frame_seq"], d["t_s"], tuple(d["position_mm"]), d["n_inliers"], d["n_points"]
+        )
+        for d in read_jsonl(run_dir / "tracks.jsonl")
+    ]
+    if len(robot) < 2 or not tracks:
+        raise ConfigError(f"{run_dir}: needs robot.jsonl and tracks.jsonl samples to evaluate")
+    return RunData.from_samples(meta, tracks, robot)
