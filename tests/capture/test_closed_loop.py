@@ -1,0 +1,118 @@
+"""Closed loop on one clock: robot moves, cameras render it, the recording holds both, and the
+known capture latency is recovered from the motion; recording then replay re-tracks identically."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from capture.standins import BlobRenderer, BlobTracker3D, TrajectoryPoseSource, blob_centroid
+from drivers.cameras import iter_frames
+from lab.latency import led_latency, motion_latency
+from lab.recording import Recorder, RunReader
+from lab.recording.format import parse_track
+from lab.recording.reader import read_jsonl
+from lab.recording.replay import retrack
+from mocks.cameras import CameraFaults, MockStereoCamera
+from protocol.records import RobotSample
+
+LATENCY_S = 0.047
+ROBOT_RATE_HZ = 250.0
+
+
+def record_closed_loop(run_dir, trajectory, latency_s=LATENCY_S, n_frames=100):
+    """Mock robot feedback at 250 Hz and mock camera pairs, interleaved in arrival order."""
+    t0 = 100.0
+    robot = TrajectoryPoseSource(trajectory, t0_s=t0)
+    cam = MockStereoCamera(
+        BlobRenderer(),
+        robot,
+        fps=30,
+        simulated=True,
+        t0_s=t0,
+        faults=CameraFaults(latency_s=latency_s, jitter_s=0.001),
+        seed=7,
+    )
+    tracker = BlobTracker3D()
+    k_robot = 0
+    with Recorder(run_dir, fps=30) as rec:
+        for frame in iter_frames(cam, count=n_frames):
+            while t0 + k_robot / ROBOT_RATE_HZ <= frame.meta.t_right_s:
+                t = t0 + k_robot / ROBOT_RATE_HZ
+                rec.write_robot(RobotSample(t, t - t0, robot.actual_pose_at(t), k_robot))
+                k_robot += 1
+            rec.write_frame(frame)
+            for sample in tracker.update(frame):
+                rec.write_track(sample)
+    return RunReader(run_dir)
+
+
+def video_features(reader: RunReader) -> tuple[np.ndarray, np.ndarray]:
+    t, feats = [], []
+    for f in reader.frames():
+        (xl, yl), (xr, _) = blob_centroid(f.left), blob_centroid(f.right)
+        t.append(f.meta.t_left_s)
+        feats.append((xl, yl, xr))
+    return np.asarray(t), np.asarray(feats)
+
+
+def test_known_latency_recovered_within_a_frame(tmp_path, xyz_trajectory):
+    reader = record_closed_loop(tmp_path / "run", xyz_trajectory)
+    robot = reader.robot()
+    assert reader.status == "complete" and len(robot) > 700
+    t_video, feats = video_features(reader)
+    t_robot = np.array([s.t_host_s for s in robot])
+    p_robot = np.array([s.pose.position_mm for s in robot])
+    est = motion_latency(t_video, feats, t_robot, p_robot)
+    assert abs(est.lag_s - LATENCY_S) < 1 / 30
+    assert abs(est.lag_s - LATENCY_S) < 0.005  # in practice a few ms
+    assert est.score > 0.99
+
+
+def test_zero_latency_gives_zero_lag(tmp_path, xyz_trajectory):
+    reader = record_closed_loop(tmp_path / "run", xyz_trajectory, latency_s=0.0, n_frames=80)
+    t_video, feats = video_features(reader)
+    robot = reader.robot()
+    est = motion_latency(
+        t_video,
+        feats,
+        np.array([s.t_host_s for s in robot]),
+        np.array([s.pose.position_mm for s in robot]),
+    )
+    assert abs(est.lag_s) < 0.005
+
+
+def test_led_method_recovers_latency():
+    rng = np.random.default_rng(5)
+    slot_s, latency_s = 0.1, 0.061
+    levels = rng.integers(0, 2, 80).astype(float)
+    t_edges = np.arange(80) * slot_s
+    t_exposure = np.arange(int(7.5 * 30)) / 30 + 0.3
+    lit = levels[np.searchsorted(t_edges, t_exposure, side="right") - 1]
+    brightness = 40 + 150 * lit + rng.normal(0, 3, lit.size)
+    est = led_latency(t_exposure + latency_s, brightness, t_edges, levels)
+    assert abs(est.lag_s - latency_s) < 1 / 30
+
+
+def test_record_then_replay_gives_identical_tracks(tmp_path, xyz_trajectory):
+    reader = record_closed_loop(tmp_path / "run", xyz_trajectory, n_frames=60)
+    live = reader.tracks()
+    replayed = retrack(tmp_path / "run", "blob", tmp_path / "out", lambda _b, _g: BlobTracker3D())
+    assert len(live) == 60
+    assert replayed == live
+    assert read_jsonl(tmp_path / "out" / "tracks.jsonl", parse_track) == live
+
+
+def test_replay_reproduces_mock_with_dropped_frames(tmp_path, xyz_trajectory):
+    robot = TrajectoryPoseSource(xyz_trajectory)
+    cam = MockStereoCamera(
+        BlobRenderer(), robot, simulated=True, faults=CameraFaults(drop_probability=0.05), seed=3
+    )
+    live = list(iter_frames(cam, count=40))
+    with Recorder(tmp_path / "run", fps=30) as rec:
+        for f in live:
+            rec.write_frame(f)
+    replay = list(RunReader(tmp_path / "run").frames())
+    assert [f.meta for f in replay] == [f.meta for f in live]
+    assert all(np.array_equal(a.left, b.left) for a, b in zip(live, replay, strict=True))
+    assert pytest.approx(cam.stats().pairs) == 40
