@@ -102,7 +102,7 @@ def find_image_pairs(directory: Path) -> list[tuple[str, Path, Path]]:
     missing += [f"{p.name} (no left*{k})" for k, p in right.items() if k not in left]
     if missing:
         raise ConfigError(f"{directory}: images without a partner: {', '.join(sorted(missing))}")
-    return [(key or "view", left[key], right[key]) for key in sorted(left)]
+    return [(key.lstrip("_-. ") or "view", left[key], right[key]) for key in sorted(left)]
 
 
 def _read(path: Path) -> np.ndarray:

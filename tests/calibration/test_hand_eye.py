@@ -1,0 +1,102 @@
+"""Camera-to-robot fits from synthetic corner projections with realistic noise."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from calibration.synthetic import make_calibration
+from lab.calibration.board import Board
+from lab.calibration.hand_eye import AffineParts, fit_affine, fit_rigid
+from lab.calibration.routine import PoseObservation, board_centre_cam, fit_observations
+from protocol.pose import Pose, rotvec_to_matrix
+from protocol.poses import PoseSetSpec, make_pose_set
+from tracking.geometry import StereoGeometry
+
+BOARD = Board(9, 6, 3.0)
+R_ROBOT_CAM = rotvec_to_matrix(np.array([2.9, 0.4, -0.2]))
+T_ROBOT_CAM = np.array([380.0, 15.0, 420.0])
+
+
+def _observations(
+    noise_px: float, rotations: bool, seed: int = 0
+) -> tuple[list[PoseObservation], np.ndarray]:
+    """Board poses on the 125 grid, projected into both views with Gaussian corner noise."""
+    rng = np.random.default_rng(seed)
+    cal = make_calibration(size=(1920, 1080), focal_px=1800.0, baseline_mm=5.0)
+    geom = StereoGeometry(cal)
+    spec = PoseSetSpec(centre_mm=(400.0, 0.0, 320.0), size_mm=(30.0, 30.0, 30.0))
+    pose_set = make_pose_set(spec)
+    offset = np.array([-12.0, -7.5, 25.0])  # flange -> board centre, flange frame
+    R_cam_robot, t_cam_robot = R_ROBOT_CAM.T, -R_ROBOT_CAM.T @ T_ROBOT_CAM
+    obs = []
+    for i, p in enumerate(pose_set.positions_mm):
+        rv = rng.normal(0, 0.15, 3) if rotations else np.zeros(3)
+        R_flange = rotvec_to_matrix(rv)
+        centre_robot = p + R_flange @ offset
+        corners_board = BOARD.object_points() - BOARD.centre_mm()
+        # board plane faces the camera: its normal is the camera's -z seen from the robot
+        R_robot_board = R_flange @ R_ROBOT_CAM
+        corners_robot = corners_board @ R_robot_board.T + centre_robot
+        corners_cam = corners_robot @ R_cam_robot.T + t_cam_robot
+        left, right = geom.project(corners_cam)
+        left += rng.normal(0, noise_px, left.shape)
+        right += rng.normal(0, noise_px, right.shape)
+        pose = Pose.from_position(p, tuple(Pose.from_matrix(np.eye(4)).quat_wxyz))
+        if rotations:
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R_flange, p
+            pose = Pose.from_matrix(T)
+        obs.append(PoseObservation(i, pose, pose, board_centre_cam(geom, left, right), len(left)))
+    return obs, pose_set.held_out
+
+
+def test_affine_recovers_known_transform_with_corner_noise() -> None:
+    obs, held = _observations(noise_px=0.1, rotations=False)
+    result = fit_observations(obs, held)
+    M = result.affine.matrix
+    assert np.allclose(M[:, :3], R_ROBOT_CAM, atol=2e-3)
+    # the translation absorbs the constant board offset, so compare mapped points instead
+    cam = np.array([o.centre_cam_mm for o in obs])
+    robot = np.array([o.reported.position for o in obs])
+    err = np.linalg.norm(result.affine.apply(cam) - robot, axis=1)
+    assert err.max() > 0 and err.mean() < 0.062
+    assert result.affine.held_out.n == len(held) and result.affine.held_out.mean_mm < 0.062
+    assert abs(result.affine.notes["scale_max"] - 1) < 5e-3
+    assert result.rigid.held_out.mean_mm < 0.1
+
+
+def test_rigid_is_worse_when_triangulation_has_a_scale_error() -> None:
+    obs, held = _observations(noise_px=0.05, rotations=False)
+    cam = np.array([o.centre_cam_mm for o in obs])
+    robot = np.array([o.reported.position for o in obs])
+    # a 1% depth-scale bias (wrong baseline) is absorbed by the affine, not by a rigid fit
+    biased = cam * np.array([1.0, 1.0, 1.01])
+    M_aff, _ = fit_affine(biased, robot)
+    M_rig, _ = fit_rigid(biased, robot)
+    res_aff = np.linalg.norm(biased @ M_aff[:, :3].T + M_aff[:, 3] - robot, axis=1).mean()
+    res_rig = np.linalg.norm(biased @ M_rig[:, :3].T + M_rig[:, 3] - robot, axis=1).mean()
+    assert res_aff < 0.05 < res_rig
+    assert abs(AffineParts.of(M_aff).scales[2] - 1 / 1.01) < 2e-3
+
+
+def test_offset_is_estimated_when_orientation_varies() -> None:
+    obs, held = _observations(noise_px=0.1, rotations=True)
+    result = fit_observations(obs, held)
+    n = result.rigid.notes
+    assert np.allclose(
+        [n["offset_x_mm"], n["offset_y_mm"], n["offset_z_mm"]], [-12, -7.5, 25], atol=0.3
+    )
+    assert np.allclose(result.rigid.matrix[:, :3], R_ROBOT_CAM, atol=3e-3)
+    assert np.allclose(result.rigid.matrix[:, 3], T_ROBOT_CAM, atol=0.5)
+    assert result.affine.held_out.mean_mm < 0.1
+
+
+def test_rejected_poses_are_recorded_and_left_out() -> None:
+    obs, held = _observations(noise_px=0.1, rotations=False)
+    obs[3] = PoseObservation(
+        3, obs[3].commanded, obs[3].reported, None, 0, "board not found in left view"
+    )
+    result = fit_observations(obs, held)
+    assert result.affine.train.n + result.affine.held_out.n == len(obs) - 1
+    assert "pose 3: board not found in left view" in result.summary_markdown()
+    assert "rejected" in result.poses_csv().splitlines()[4]

@@ -1,0 +1,109 @@
+"""The camera-to-robot routine against a robot that moves a rendered board in front of the cameras."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calibration.synthetic import Renderer, make_calibration
+from lab.calibration.board import Board
+from lab.calibration.routine import calibrate_camera_to_robot
+from protocol.calibration import CameraToRobot
+from protocol.errors import ConfigError
+from protocol.pose import Pose, rotvec_to_matrix
+from protocol.poses import PoseSetSpec, make_pose_set
+from protocol.records import FrameMeta, StereoFrame
+from protocol.rig import SafetyLimits
+from tracking.geometry import StereoGeometry
+
+BOARD = Board(7, 4, 3.0)
+R_ROBOT_CAM = rotvec_to_matrix(np.array([np.pi, 0.0, 0.0]))
+T_ROBOT_CAM = np.array([400.0, 0.0, 400.0])
+OFFSET = np.array([3.0, -2.0, 15.0])  # flange -> board centre
+
+
+class BoardRobot:
+    """Moves instantly; reports its pose with 0.01 mm repeatability noise."""
+
+    def __init__(self) -> None:
+        self.pose = Pose.from_position(np.array([400.0, 0.0, 300.0]))
+        self.moves: list[Pose] = []
+        self.rng = np.random.default_rng(0)
+
+    def move_to(self, pose: Pose, speed_mm_s: float) -> None:
+        self.moves.append(pose)
+        self.pose = pose
+
+    def current_pose(self) -> Pose:
+        return self.pose.with_position(self.pose.position + self.rng.normal(0, 0.01, 3))
+
+
+class BoardCamera:
+    """Renders the board wherever the robot holds it; can hide it at chosen moves."""
+
+    fps = 30.0
+
+    def __init__(self, robot: BoardRobot, hide_at: set[int]) -> None:
+        self.robot, self.hide_at = robot, hide_at
+        self.cal = make_calibration(size=(640, 360), focal_px=600.0, baseline_mm=5.0)
+        self.renderer = Renderer(self.cal, BOARD, px_per_mm=8.0)
+
+    def read(self, timeout_s: float | None = None) -> StereoFrame:
+        t = time.monotonic()
+        meta = FrameMeta(0, t, t)
+        if len(self.robot.moves) in self.hide_at:
+            blank = np.full((360, 640, 3), 128, np.uint8)
+            return StereoFrame(blank, blank, meta)
+        centre_robot = self.robot.pose.position + OFFSET
+        centre_cam = R_ROBOT_CAM.T @ (centre_robot - T_ROBOT_CAM)
+        R_cam_board = np.eye(3)
+        t = centre_cam - R_cam_board @ BOARD.centre_mm()
+        left, right = self.renderer.render(R_cam_board, t, noise=1.0)
+        return StereoFrame(left, right, meta)
+
+    def stats(self) -> None:  # pragma: no cover - not used by the routine
+        return None
+
+    def close(self) -> None:  # pragma: no cover
+        return None
+
+
+def test_routine_recovers_transform_and_records_rejections(tmp_path: Path) -> None:
+    robot = BoardRobot()
+    camera = BoardCamera(robot, hide_at={4})
+    pose_set = make_pose_set(
+        PoseSetSpec(
+            centre_mm=(400, 0, 300), size_mm=(16, 10, 16), counts=(3, 2, 3), held_out_fraction=0.25
+        )
+    )
+    progress: list[tuple[int, int, str]] = []
+    fit = calibrate_camera_to_robot(
+        robot, camera, StereoGeometry(camera.cal), pose_set, 0.0,
+        lambda i, n, s: progress.append((i, n, s)),
+        board=BOARD, safety=SafetyLimits(), out_dir=tmp_path, sleep=lambda s: None,
+    )  # fmt: skip
+    assert len(progress) == len(pose_set) and progress[3][2].startswith("board not found")
+    assert np.allclose(fit.matrix[:, :3], R_ROBOT_CAM, atol=0.02)
+    cam = R_ROBOT_CAM.T @ (np.array([405.0, 3.0, 305.0]) + OFFSET - T_ROBOT_CAM)
+    assert np.linalg.norm(fit.apply(cam) - [405.0, 3.0, 305.0]) < 0.1
+    assert fit.held_out is not None and fit.held_out.mean_mm < 0.1
+    assert np.allclose(robot.moves[-1].position_mm, (400.0, 0.0, 300.0), atol=0.05)  # start
+    saved = CameraToRobot.load(tmp_path / "camera_to_robot.json")
+    assert np.allclose(saved.matrix, fit.matrix)
+    assert "pose 3: board not found" in (tmp_path / "summary.md").read_text()
+    assert (tmp_path / "camera_to_robot_rigid.json").exists()
+
+
+def test_routine_refuses_poses_outside_the_safety_box() -> None:
+    robot = BoardRobot()
+    camera = BoardCamera(robot, hide_at=set())
+    pose_set = make_pose_set(PoseSetSpec(centre_mm=(400, 0, 300), size_mm=(400, 10, 10)))
+    with pytest.raises(ConfigError, match="outside the safety workspace"):
+        calibrate_camera_to_robot(
+            robot, camera, StereoGeometry(camera.cal), pose_set, 0.0, None,
+            board=BOARD, safety=SafetyLimits(), sleep=lambda s: None,
+        )  # fmt: skip
+    assert robot.moves == []

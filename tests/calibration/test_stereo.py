@@ -1,0 +1,108 @@
+"""Stereo calibration on rendered checkerboard views, through the command line, and its bad inputs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from calibration.synthetic import Renderer, board_pose, make_calibration
+from lab.calibration.board import Board
+from lab.calibration.stereo import StereoView, calibrate_stereo, find_image_pairs
+from lab.cli import app
+from protocol.calibration import StereoCalibration
+from protocol.errors import ConfigError
+
+BOARD = Board(9, 6, 4.0)
+TRUE = make_calibration(size=(960, 540), focal_px=900.0, baseline_mm=5.0)
+
+
+def _write_views(directory: Path, n: int, seed: int = 1) -> None:
+    rng = np.random.default_rng(seed)
+    renderer = Renderer(TRUE, BOARD)
+    for i in range(n):
+        centre = np.array([rng.uniform(-12, 15), rng.uniform(-7, 7), rng.uniform(85, 115)])
+        tilt = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3)])
+        left, right = renderer.render(*board_pose(BOARD, centre, tilt), noise=2.0, rng=rng)
+        cv2.imwrite(str(directory / f"left_{i:02d}.png"), left)
+        cv2.imwrite(str(directory / f"right_{i:02d}.png"), right)
+
+
+@pytest.fixture(scope="module")
+def views_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("views")
+    _write_views(d, 9)
+    blank = np.full((540, 960, 3), 128, np.uint8)
+    cv2.imwrite(str(d / "left_99.png"), blank)  # board missing in one view of this pair
+    cv2.imwrite(str(d / "right_99.png"), cv2.imread(str(d / "right_00.png")))
+    return d
+
+
+def test_cli_recovers_focal_and_baseline(views_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "stereo.yaml"
+    args = ["calibrate-stereo", "--images", str(views_dir), "--pattern", "9x6", "--square", "4",
+            "--out", str(out)]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "rejected 99: board not found in the left image" in result.output
+    cal = StereoCalibration.load(out)
+    assert abs(cal.baseline_mm - TRUE.baseline_mm) / TRUE.baseline_mm < 0.01
+    K, K_true = np.array(cal.K1), np.array(TRUE.K1)
+    assert abs(K[0, 0] - K_true[0, 0]) / K_true[0, 0] < 0.005
+    assert abs(np.array(cal.K2)[1, 1] - np.array(TRUE.K2)[1, 1]) / K_true[1, 1] < 0.005
+    assert cal.rms_px is not None and cal.rms_px < 0.3
+    assert (tmp_path / "stereo_summary.md").read_text().count("| yes |") == 9
+
+
+def test_outlier_view_is_rejected() -> None:
+    rng = np.random.default_rng(3)
+    obj = BOARD.object_points()
+    K, D = np.array(TRUE.K1), np.zeros(5)
+    a = TRUE.arrays()
+    views = []
+    for i in range(8):
+        rv = rng.uniform(-0.4, 0.4, 3)
+        tv = np.array([rng.uniform(-15, 0), rng.uniform(-10, 0), rng.uniform(90, 110)])
+        left, _ = cv2.projectPoints(obj, rv, tv, K, D)
+        R_b, _ = cv2.Rodrigues(rv)
+        rv_r, _ = cv2.Rodrigues(a["R"] @ R_b)
+        right, _ = cv2.projectPoints(obj, rv_r, a["R"] @ tv + a["T"], np.array(TRUE.K2), D)
+        left = left.reshape(-1, 2) + rng.normal(0, 0.1, (len(obj), 2))
+        right = right.reshape(-1, 2) + rng.normal(0, 0.1, (len(obj), 2))
+        if i == 5:
+            left = left + rng.normal(0, 3.0, left.shape)  # a smeared detection
+        views.append(StereoView(f"v{i}", left, right))
+    result = calibrate_stereo(views, BOARD, TRUE.image_size)
+    bad = [v for v in result.views if not v.used]
+    assert [v.name for v in bad] == ["v5"] and "outlier" in bad[0].reason
+    assert abs(result.calibration.baseline_mm - 5.0) < 0.1
+
+
+def test_missing_partner_is_an_error(tmp_path: Path) -> None:
+    img = np.zeros((20, 20, 3), np.uint8)
+    for name in ("left_a.png", "right_a.png", "left_b.png", "right_c.png"):
+        cv2.imwrite(str(tmp_path / name), img)
+    with pytest.raises(ConfigError, match=r"left_b.png \(no right\*_b\).*right_c.png"):
+        find_image_pairs(tmp_path)
+
+
+def test_pattern_not_found_anywhere(views_dir: Path, tmp_path: Path) -> None:
+    for i in range(2):
+        for side in ("left", "right"):
+            src = views_dir / f"{side}_{i:02d}.png"
+            (tmp_path / src.name).write_bytes(src.read_bytes())
+    args = ["calibrate-stereo", "--images", str(tmp_path), "--pattern", "7x7", "--square", "4",
+            "--out", str(tmp_path / "c.yaml")]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert isinstance(result.exception, ConfigError)
+    assert "pattern 7x7 not found" in str(result.exception)
+
+
+def test_wrong_pattern_string_on_cli(views_dir: Path, tmp_path: Path) -> None:
+    args = ["calibrate-stereo", "--images", str(views_dir), "--pattern", "9by6", "--square", "4",
+            "--out", str(tmp_path / "c.yaml")]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert isinstance(result.exception, ConfigError) and "COLSxROWS" in str(result.exception)
