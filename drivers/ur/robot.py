@@ -1,0 +1,322 @@
+"""URRobot: a Universal Robots arm over RTDE with ur_rtde (moveL positioning, servoL streaming).
+
+ur_rtde's constructors block without a timeout and hold the GIL, so `connect()` first checks
+that the controller answers on its ports within `connect_timeout_s`. Streaming sends one servoL
+per controller cycle and, between sends, polls the RTDE receive interface so that every new
+data package gets a host time.monotonic() stamp close to its arrival.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import time
+from collections.abc import Callable
+from typing import Any
+
+from drivers.robot import (
+    ClockMap,
+    ConnectionFailed,
+    ControllerState,
+    RobotError,
+    RobotNotReady,
+    StreamLog,
+)
+from drivers.safety import MotionGuard, SafetyViolation
+from drivers.ur.convert import pose_from_ur, pose_to_ur
+from protocol.pose import Pose
+from protocol.records import RobotSample
+from protocol.rig import RobotConfig, SafetyLimits
+from protocol.trajectory import Trajectory
+
+log = logging.getLogger(__name__)
+
+RTDE_PORT = 30004
+DASHBOARD_PORT = 29999
+_FEEDBACK = [
+    "timestamp",
+    "actual_TCP_pose",
+    "runtime_state",
+    "robot_mode",
+    "safety_mode",
+    "safety_status_bits",
+    "robot_status_bits",
+]
+_PROTECTIVE_STOP_BIT = 1 << 2
+_EMERGENCY_STOP_BIT = 1 << 7
+_RUNTIME_PLAYING = 2
+_ROBOT_MODE_RUNNING = 7
+_POLL_S = 0.0003
+
+
+def _check_reachable(host: str, ports: tuple[int, ...], timeout_s: float) -> None:
+    for port in ports:
+        try:
+            with socket.create_connection((host, port), timeout=timeout_s):
+                pass
+        except OSError as err:
+            raise ConnectionFailed(
+                f"UR controller {host} does not answer on port {port} within {timeout_s:g} s: {err}"
+            ) from None
+
+
+class _AbortError(Exception):
+    """Internal: end the stream with this reason."""
+
+    def __init__(self, reason: str, link_lost: bool = False):
+        super().__init__(reason)
+        self.reason = reason
+        self.link_lost = link_lost
+
+
+class URRobot:
+    """A UR arm driven through ur_rtde: move_to (moveL), follow (servoL stream), stop.
+
+    Satisfies drivers.robot.Robot; every target, path and setpoint passes drivers.safety.MotionGuard.
+    """
+
+    def __init__(
+        self,
+        config: RobotConfig,
+        limits: SafetyLimits,
+        *,
+        servo_lookahead_s: float = 0.05,
+        servo_gain: float = 600.0,
+        stop_decel_mm_s2: float | None = None,
+    ):
+        self.config = config
+        self.guard = MotionGuard(limits)
+        self.rate_hz = config.rtde_frequency_hz
+        self.servo_lookahead_s = servo_lookahead_s
+        self.servo_gain = servo_gain
+        self.stop_decel_mm_s2 = stop_decel_mm_s2 or limits.max_accel_mm_s2
+        self._rcv: Any = None
+        self._ctl: Any = None
+        self._servoing = False
+
+    @property
+    def limits(self) -> SafetyLimits:
+        """The safety envelope the guard enforces."""
+        return self.guard.limits
+
+    # ---- lifecycle -----------------------------------------------------------------------
+
+    def connect(self) -> None:
+        """Open the receive and control interfaces (uploads ur_rtde's control script)."""
+        if self._ctl is not None:
+            return
+        import rtde_control
+        import rtde_receive
+
+        host = self.config.host
+        _check_reachable(host, (RTDE_PORT, DASHBOARD_PORT), self.config.connect_timeout_s)
+        try:
+            self._rcv = rtde_receive.RTDEReceiveInterface(host, self.rate_hz, _FEEDBACK)
+            self._ctl = rtde_control.RTDEControlInterface(host, self.rate_hz)
+        except (RuntimeError, ValueError) as err:
+            self._disconnect()
+            raise ConnectionFailed(f"ur_rtde could not attach to {host}: {err}") from err
+        problems = self._problems()
+        if problems:
+            self._disconnect()
+            raise RobotNotReady(f"UR controller {host}: {'; '.join(problems)}")
+        log.info("connected to UR controller %s at %g Hz", host, self.rate_hz)
+
+    def close(self) -> None:
+        """Stop the arm, end the control script, and close both interfaces."""
+        if self._ctl is None and self._rcv is None:
+            return
+        try:
+            if not self._problems():
+                self.stop()
+                self._ctl.stopScript()
+        finally:
+            self._disconnect()
+
+    def _disconnect(self) -> None:
+        for iface in (self._ctl, self._rcv):
+            if iface is not None:
+                try:
+                    iface.disconnect()
+                except RuntimeError as err:
+                    log.warning("ur_rtde disconnect: %s", err)
+        self._ctl = self._rcv = None
+        self._servoing = False
+
+    def __enter__(self) -> URRobot:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- state and feedback --------------------------------------------------------------
+
+    def _require(self) -> tuple[Any, Any]:
+        if self._ctl is None or self._rcv is None:
+            raise RobotError("URRobot is not connected")
+        return self._rcv, self._ctl
+
+    def _problems(self) -> list[str]:
+        """Why the arm may not move now, from the latest RTDE package (empty when it may)."""
+        rcv, ctl = self._require()
+        out = []
+        if not (rcv.isConnected() and ctl.isConnected()):
+            out.append("lost the RTDE connection to the controller")
+        bits = int(rcv.getSafetyStatusBits())
+        if bits & _PROTECTIVE_STOP_BIT:
+            out.append("protective stop on the controller")
+        if bits & _EMERGENCY_STOP_BIT:
+            out.append("emergency stop on the controller")
+        if int(rcv.getRobotMode()) != _ROBOT_MODE_RUNNING:
+            out.append(f"robot mode {int(rcv.getRobotMode())} is not RUNNING (power/brakes)")
+        if int(rcv.getRuntimeState()) != _RUNTIME_PLAYING:
+            out.append("the ur_rtde control script is not running on the controller")
+        return out
+
+    def state(self) -> ControllerState:
+        """Motors (robot mode RUNNING, no stop), remote control and the control script."""
+        rcv, _ = self._require()
+        problems = self._problems()
+        motors_on = int(rcv.getRobotMode()) == _ROBOT_MODE_RUNNING and not any(
+            "stop on the controller" in p for p in problems
+        )
+        return ControllerState(
+            motors_on=motors_on,
+            # ur_rtde's control interface refuses controllers that are not in remote control
+            auto_mode=True,
+            program_running=int(rcv.getRuntimeState()) == _RUNTIME_PLAYING,
+            detail="; ".join(problems),
+        )
+
+    def current_pose(self) -> RobotSample:
+        """The latest TCP pose (mm) with the host time it was read and the controller time."""
+        rcv, _ = self._require()
+        t_robot = float(rcv.getTimestamp())
+        pose = pose_from_ur(rcv.getActualTCPPose())
+        return RobotSample(
+            t_host_s=time.monotonic(), t_robot_s=t_robot, pose=pose, seq=self._seq(t_robot)
+        )
+
+    def _seq(self, t_robot_s: float) -> int:
+        return round(t_robot_s * self.rate_hz)
+
+    # ---- motion --------------------------------------------------------------------------
+
+    def _raise_if_not_ready(self) -> None:
+        problems = self._problems()
+        if problems:
+            raise RobotNotReady("; ".join(problems))
+
+    def move_to(self, pose: Pose, speed_mm_s: float, accel_mm_s2: float | None = None) -> None:
+        """Move in a straight line to `pose` and block until it is reached (moveL)."""
+        _, ctl = self._require()
+        accel = accel_mm_s2 if accel_mm_s2 is not None else self.limits.max_accel_mm_s2
+        self.guard.check_move(self.current_pose().pose, pose, speed_mm_s)
+        if not 0 < accel <= self.limits.max_accel_mm_s2:
+            raise SafetyViolation(
+                f"acceleration {accel} mm/s^2 is outside 0..{self.limits.max_accel_mm_s2} mm/s^2"
+            )
+        self._raise_if_not_ready()
+        if not ctl.moveL(pose_to_ur(pose), speed_mm_s / 1000.0, accel / 1000.0):
+            reason = "; ".join(self._problems()) or "the controller did not complete moveL"
+            raise RobotError(f"moveL to {pose.position_mm} failed: {reason}")
+
+    def stop(self) -> None:
+        """Bring the arm to rest (servoStop while streaming, else stopL); no-op when faulted."""
+        _, ctl = self._require()
+        servoing, self._servoing = self._servoing, False
+        if self._problems():
+            return
+        decel_m_s2 = self.stop_decel_mm_s2 / 1000.0
+        if servoing:
+            ctl.servoStop(decel_m_s2)
+        else:
+            ctl.stopL(decel_m_s2)
+
+    def follow(
+        self, trajectory: Trajectory, on_sample: Callable[[RobotSample], None] | None = None
+    ) -> StreamLog:
+        """Stream `trajectory` (robot base frame, mm, starting at the current position) with
+        servoL at the controller rate, keeping the current orientation.
+
+        Returns the run's log; a fault (protective stop, lost feedback, a sample outside the
+        workspace) ends the run with `aborted` set and the arm stopped.
+        """
+        self._require()
+        start = self.current_pose().pose
+        self.guard.check_path(trajectory.t_s, trajectory.position_mm, start_mm=start.position)
+        path = trajectory.resample(self.rate_hz)
+        self._raise_if_not_ready()
+        run = StreamLog(on_sample=on_sample)
+        run.event(time.monotonic(), "start", f"UR servoL stream at {self.rate_hz:g} Hz")
+        try:
+            self._stream(path, start.quat_wxyz, run)
+        except _AbortError as abort:
+            run.abort(time.monotonic(), abort.reason)
+            log.error("UR run aborted: %s", abort.reason)
+            self._stop_after_abort(abort.link_lost)
+            return run
+        except BaseException as err:
+            run.abort(time.monotonic(), f"run interrupted: {err!r}")
+            self._stop_after_abort(link_lost=False)
+            raise
+        self.stop()
+        run.event(time.monotonic(), "end")
+        return run
+
+    def _stream(
+        self, path: Trajectory, quat: tuple[float, float, float, float], run: StreamLog
+    ) -> None:
+        rcv, ctl = self._require()
+        dt = 1.0 / self.rate_hz
+        timeout_s = self.config.feedback_timeout_s
+        velocity = path.velocity_mm_s()
+        clock = ClockMap()
+        last_t_robot = float(rcv.getTimestamp())
+        t_last_new = time.monotonic()
+        t0 = time.monotonic()
+        self._servoing = True
+        for k, p in enumerate(path.position_mm):
+            try:
+                self.guard.check_setpoint(p, velocity[k])
+            except SafetyViolation as err:
+                raise _AbortError(str(err)) from err
+            target = pose_to_ur(Pose.from_position(p, quat))
+            if not ctl.servoL(target, 0.5, 0.5, dt, self.servo_lookahead_s, self.servo_gain):
+                raise _AbortError("; ".join(self._problems()) or "the controller refused servoL")
+            run.command(time.monotonic(), p)
+            deadline = t0 + (k + 1) * dt
+            while True:
+                now = time.monotonic()
+                t_robot = float(rcv.getTimestamp())
+                if t_robot != last_t_robot:
+                    last_t_robot, t_last_new = t_robot, now
+                    pose = pose_from_ur(rcv.getActualTCPPose())
+                    sample = RobotSample(now, t_robot, pose, self._seq(t_robot))
+                    run.feedback(sample, now - clock.update(now, t_robot))
+                    if not self.limits.contains(pose.position):
+                        raise _AbortError(f"TCP at {pose.position_mm} left the safety workspace")
+                elif now - t_last_new > timeout_s:
+                    raise _AbortError(
+                        f"no RTDE feedback for {now - t_last_new:.3f} s", link_lost=True
+                    )
+                if now >= deadline:
+                    break
+                time.sleep(min(_POLL_S, max(deadline - now, 0.0)))
+            if k % 25 == 0:
+                problems = self._problems()
+                if problems:
+                    raise _AbortError("; ".join(problems))
+
+    def _stop_after_abort(self, link_lost: bool) -> None:
+        """Stop if the controller can still be told. Without feedback a blocking stop could hang
+        in ur_rtde, and the arm holds its last servo target once targets stop coming; a
+        protective stop has already braked it."""
+        if link_lost:
+            self._servoing = False
+            return
+        try:
+            self.stop()
+        except RuntimeError as err:
+            log.error("could not stop the arm after the abort: %s", err)
