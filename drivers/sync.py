@@ -1,0 +1,354 @@
+"""The serial sync box: a microcontroller that flashes an LED in the endoscope's view and
+timestamps every edge on its own microsecond clock, so video-to-robot latency can be measured.
+
+Line protocol (ASCII, one message per line, `\\n`-terminated, at most 96 bytes):
+
+    $<TYPE>,<field>,...*<XX>\\n     XX = two hex digits, XOR of every byte between `$` and `*`
+
+Host -> box (h = host sequence number, echoed in the reply):
+    $VER?,h            -> $VER,h,syncbox,<version>,<board-id>
+    $PING,h            -> $PONG,h,<t_us>            t_us: the box's free-running 64-bit µs clock
+    $LED,h,OFF | ON | PULSE,<width_ms> | PRBS,<slot_ms>,<n_slots>,<seed>   -> $OK,h | $ERR,h,<code>,<text>
+    $TRIG,h,<pin>,<width_us>[,<delay_us>]  -> $OK,h   (a pulse on a robot digital input)
+    $ARM,h / $STOP,h   -> $OK,h   start / stop streaming events
+Box -> host, unsolicited (b = box sequence number, +1 per message; a gap means lost lines):
+    $EVT,b,<t_us>,<source>,<value>     an edge, stamped in the interrupt: source LED, TRIG, DI0...
+    $HB,b,<t_us>                       heartbeat, 1 Hz
+    $READY,<version>                   after boot
+
+Lines without `$`, with a bad checksum or too long are dropped and counted. Box times are mapped
+onto host monotonic time by a linear fit over PING round trips, keeping the quickest ones.
+On a lost port the reader closes it and reopens the same path (use /dev/serial/by-id/...) with
+back-off, then redoes the handshake and the clock fit; the gap is reported as an event.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import serial
+
+log = logging.getLogger(__name__)
+
+MAX_LINE = 96
+
+
+class SyncBoxError(RuntimeError):
+    """The box did not answer, answered with an error, or the port is gone."""
+
+
+def checksum(body: str) -> str:
+    """NMEA-style XOR of the body's bytes, as two hex digits."""
+    x = 0
+    for byte in body.encode("ascii"):
+        x ^= byte
+    return f"{x:02X}"
+
+
+def encode(kind: str, *fields: object) -> bytes:
+    """One framed line: `$KIND,f1,f2*XX\\n`."""
+    body = ",".join([kind, *(str(f) for f in fields)])
+    return f"${body}*{checksum(body)}\n".encode("ascii")
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    """One parsed line: its type and fields."""
+
+    kind: str
+    fields: tuple[str, ...]
+
+
+def parse_line(line: bytes) -> Message | None:
+    """The message on one line (without its terminator), or None when it is not a valid line."""
+    try:
+        text = line.decode("ascii").strip()
+    except UnicodeDecodeError:
+        return None
+    if len(text) > MAX_LINE or not text.startswith("$") or "*" not in text:
+        return None
+    body, _, given = text[1:].rpartition("*")
+    if given.upper() != checksum(body):
+        return None
+    kind, *rest = body.split(",")
+    return Message(kind, tuple(rest))
+
+
+class LineSplitter:
+    """Reassembles lines from arbitrary byte chunks; a partial line is kept, an overlong one dropped."""
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self.overlong = 0
+
+    def feed(self, data: bytes) -> list[bytes]:
+        """The complete lines in the bytes so far."""
+        self._buf.extend(data)
+        *lines, rest = bytes(self._buf).split(b"\n")
+        self._buf = bytearray(rest)
+        if len(self._buf) > 4 * MAX_LINE:
+            self._buf.clear()
+            self.overlong += 1
+        return lines
+
+    def reset(self) -> None:
+        """Forget a partial line (after a reconnect)."""
+        self._buf.clear()
+
+
+class ClockMap:
+    """Box microseconds -> host monotonic seconds, fitted on the quickest PING round trips."""
+
+    def __init__(self, keep_fraction: float = 0.5, min_drift_span_s: float = 10.0) -> None:
+        self.keep_fraction = keep_fraction
+        self.min_drift_span_s = min_drift_span_s
+        self._samples: list[tuple[float, float, float]] = []
+        self._fit: tuple[float, float] | None = None
+
+    def add(self, t_send_s: float, t_box_us: int, t_reply_s: float) -> None:
+        """One round trip: host send time, box time in the reply, host receive time."""
+        self._samples.append((t_send_s, float(t_box_us), t_reply_s))
+        self._samples = self._samples[-200:]
+        s = np.asarray(self._samples)
+        rtt = s[:, 2] - s[:, 0]
+        keep = s[rtt <= np.quantile(rtt, self.keep_fraction)]
+        mid = 0.5 * (keep[:, 0] + keep[:, 2])
+        box_s = keep[:, 1] * 1e-6
+        if len(keep) >= 2 and np.ptp(box_s) >= self.min_drift_span_s:
+            slope, intercept = np.polyfit(box_s - box_s[0], mid, 1)
+            self._fit = (float(slope), float(intercept - slope * box_s[0]))
+        else:  # too short a span to see drift: offset only
+            self._fit = (1.0, float(np.median(mid - box_s)))
+
+    @property
+    def ready(self) -> bool:
+        """True once at least one round trip is in."""
+        return self._fit is not None
+
+    @property
+    def rtt_min_s(self) -> float:
+        """The quickest round trip seen."""
+        return min(t1 - t0 for t0, _, t1 in self._samples)
+
+    def to_host(self, t_box_us: float) -> float:
+        """Host monotonic time (s) of a box timestamp."""
+        if self._fit is None:
+            raise SyncBoxError("box clock not synchronised yet")
+        slope, intercept = self._fit
+        return slope * t_box_us * 1e-6 + intercept
+
+
+@dataclass(frozen=True, slots=True)
+class SyncEvent:
+    """An edge reported by the box, on the box clock and mapped to host monotonic time."""
+
+    seq: int
+    t_box_us: int
+    t_host_s: float
+    source: str
+    value: int
+    t_receive_s: float
+
+
+@dataclass(slots=True)
+class SyncStats:
+    """Line-level health: bad lines, lost box messages, disconnects."""
+
+    bad_lines: int = 0
+    lost_messages: int = 0
+    disconnects: int = 0
+    reconnects: int = 0
+    gaps: list[tuple[float, float]] = field(default_factory=list)
+
+
+class SyncBox:
+    """The sync box on a serial port; all I/O in one reader thread, events handed over by a queue."""
+
+    def __init__(
+        self, port: str, baudrate: int = 115200, reply_timeout_s: float = 1.0, sync_rounds: int = 20
+    ) -> None:
+        self.port = port
+        self.baudrate = baudrate
+        self.reply_timeout_s = reply_timeout_s
+        self.sync_rounds = sync_rounds
+        self.clock = ClockMap()
+        self.stats = SyncStats()
+        self.version = ""
+        self.events: queue.Queue[SyncEvent] = queue.Queue()
+        self._ser: serial.Serial | None = None
+        self._splitter = LineSplitter()
+        self._lock = threading.Lock()
+        self._replies: dict[int, tuple[Message, float]] = {}
+        self._reply_ready = threading.Condition(self._lock)
+        self._host_seq = 0
+        self._box_seq: int | None = None
+        self._stop = threading.Event()
+        self._connected = threading.Event()
+        self._armed = False
+        self.last_heard_s = float("nan")
+        self._open_port()
+        self._thread = threading.Thread(target=self._run, name=f"syncbox:{port}", daemon=True)
+        self._thread.start()
+        self._handshake()
+
+    @property
+    def connected(self) -> bool:
+        """True while the port is open and working."""
+        return self._connected.is_set()
+
+    def _open_port(self) -> None:
+        try:
+            self._ser = serial.Serial(
+                self.port, self.baudrate, timeout=0.05, write_timeout=0.5, exclusive=True
+            )
+        except (serial.SerialException, OSError) as err:
+            raise SyncBoxError(f"{self.port}: cannot open the sync box ({err})") from err
+        self._splitter.reset()
+        self._box_seq = None
+        self._connected.set()
+
+    def _handshake(self) -> None:
+        reply = self.request("VER?")
+        self.version = ",".join(reply.fields[1:])
+        self.sync_clock(self.sync_rounds)
+        if self._armed:
+            self.request("ARM")
+
+    def sync_clock(self, rounds: int = 20) -> None:
+        """PING the box `rounds` times and refit the box-to-host clock map."""
+        for _ in range(rounds):
+            t0 = time.monotonic()
+            reply = self.request("PING")
+            t1 = time.monotonic()
+            self.clock.add(t0, int(reply.fields[1]), t1)
+
+    def request(self, kind: str, *fields: object) -> Message:
+        """Send one command and wait for the reply that echoes its sequence number."""
+        with self._lock:
+            self._host_seq += 1
+            h = self._host_seq
+        ser = self._ser
+        if ser is None or not self.connected:
+            raise SyncBoxError(f"{self.port}: not connected")
+        try:
+            ser.write(encode(kind, h, *fields))
+        except (serial.SerialException, OSError) as err:
+            raise SyncBoxError(f"{self.port}: write failed ({err})") from err
+        deadline = time.monotonic() + self.reply_timeout_s
+        with self._reply_ready:
+            while h not in self._replies:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise SyncBoxError(
+                        f"{self.port}: no reply to {kind} within {self.reply_timeout_s} s"
+                    )
+                self._reply_ready.wait(left)
+            reply, _ = self._replies.pop(h)
+        if reply.kind == "ERR":
+            raise SyncBoxError(f"{self.port}: {kind} refused: {','.join(reply.fields[1:])}")
+        return reply
+
+    def led(self, mode: str, *args: object) -> None:
+        """Set the LED: OFF, ON, PULSE width_ms, or PRBS slot_ms n_slots seed."""
+        self.request("LED", mode, *args)
+
+    def trigger(self, pin: int, width_us: int, delay_us: int = 0) -> None:
+        """Pulse a digital output (e.g. a robot digital input)."""
+        self.request("TRIG", pin, width_us, delay_us)
+
+    def arm(self) -> None:
+        """Start event streaming."""
+        self.request("ARM")
+        self._armed = True
+
+    def disarm(self) -> None:
+        """Stop event streaming."""
+        self.request("STOP")
+        self._armed = False
+
+    def next_event(self, timeout_s: float = 1.0) -> SyncEvent:
+        """The next edge; raises SyncBoxError on silence."""
+        try:
+            return self.events.get(timeout=timeout_s)
+        except queue.Empty:
+            raise SyncBoxError(f"{self.port}: no event within {timeout_s} s") from None
+
+    def close(self) -> None:
+        """Stop the reader and close the port."""
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        if self._ser is not None:
+            self._ser.close()
+
+    # ---- reader thread -------------------------------------------------------------------
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            ser = self._ser
+            try:
+                assert ser is not None
+                data = ser.read(ser.in_waiting or 1)
+            except (serial.SerialException, OSError, TypeError) as err:
+                self._lost(err)
+                continue
+            t_receive = time.monotonic()
+            for line in self._splitter.feed(data):
+                self._dispatch(line, t_receive)
+
+    def _dispatch(self, line: bytes, t_receive_s: float) -> None:
+        msg = parse_line(line)
+        if msg is None:
+            self.stats.bad_lines += 1
+            return
+        self.last_heard_s = t_receive_s
+        if msg.kind in ("EVT", "HB"):
+            b = int(msg.fields[0])
+            if self._box_seq is not None and b > self._box_seq + 1:
+                self.stats.lost_messages += b - self._box_seq - 1
+            self._box_seq = b
+            if msg.kind == "EVT" and self.clock.ready:
+                t_us = int(msg.fields[1])
+                self.events.put(
+                    SyncEvent(
+                        b,
+                        t_us,
+                        self.clock.to_host(t_us),
+                        msg.fields[2],
+                        int(msg.fields[3]),
+                        t_receive_s,
+                    )
+                )
+        elif msg.kind in ("VER", "PONG", "OK", "ERR"):
+            with self._reply_ready:
+                self._replies[int(msg.fields[0])] = (msg, t_receive_s)
+                self._reply_ready.notify_all()
+
+    def _lost(self, err: BaseException) -> None:
+        t_lost = time.monotonic()
+        self._connected.clear()
+        self.stats.disconnects += 1
+        log.warning("%s: sync box lost (%s); reopening", self.port, err)
+        if self._ser is not None:
+            self._ser.close()
+        delay = 0.5
+        while not self._stop.is_set():
+            try:
+                self._open_port()
+            except SyncBoxError:
+                self._stop.wait(delay)
+                delay = min(2 * delay, 5.0)
+                continue
+            self.stats.reconnects += 1
+            self.stats.gaps.append((t_lost, time.monotonic()))
+            threading.Thread(target=self._rehandshake, daemon=True).start()
+            return
+
+    def _rehandshake(self) -> None:
+        try:
+            self._handshake()
+        except SyncBoxError as err:
+            log.error("%s: handshake after reconnect failed: %s", self.port, err)

@@ -1,0 +1,116 @@
+"""The sync box driver against the pty mock: framing, clock mapping, LED edges, faults, replug."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from drivers.sync import ClockMap, LineSplitter, SyncBox, SyncBoxError, encode, parse_line
+from mocks.sync import MockSyncBox
+
+
+def test_framing_round_trip_and_rejections():
+    line = encode("EVT", 17, 123456789, "LED", 1)
+    assert line.startswith(b"$EVT,17,123456789,LED,1*") and line.endswith(b"\n")
+    msg = parse_line(line[:-1])
+    assert msg is not None and msg.kind == "EVT" and msg.fields == ("17", "123456789", "LED", "1")
+    good = line[-3:-1]
+    wrong = b"00" if good != b"00" else b"FF"
+    assert parse_line(line[:-3] + wrong) is None
+    assert parse_line(b"EVT,1*00") is None
+    assert parse_line(b"$" + b"A" * 120 + b"*00") is None
+
+
+def test_splitter_keeps_partial_lines():
+    s = LineSplitter()
+    assert s.feed(b"$PONG,1,5") == []
+    assert s.feed(b"*00\n$OK,2") == [b"$PONG,1,5*00"]
+    assert s.feed(b"*00\n") == [b"$OK,2*00"]
+
+
+def test_clock_map_recovers_offset_and_drift():
+    rng = np.random.default_rng(0)
+    cm = ClockMap()
+    drift = 1 + 200e-6
+    for k in range(50):
+        t0 = 10.0 + 1.0 * k
+        rtt = 0.001 + rng.exponential(0.002)
+        box_us = int((t0 + rtt / 2 - 3.0) * 1e6 / drift)
+        cm.add(t0, box_us, t0 + rtt)
+    box_at_80 = (80.0 - 3.0) * 1e6 / drift  # 20 s past the last sample: drift matters (15 ms)
+    assert cm.to_host(box_at_80) == pytest.approx(80.0, abs=0.001)
+
+
+@pytest.fixture
+def box(tmp_path):
+    mock = MockSyncBox(tmp_path / "syncbox")
+    yield mock
+    mock.close()
+
+
+def test_handshake_clock_and_led_edges(box):
+    dev = SyncBox(str(box.link_path), sync_rounds=10)
+    try:
+        assert dev.version.startswith("syncbox,1.0.0")
+        # the mapped box clock lands on host time within a millisecond
+        now = time.monotonic()
+        assert dev.clock.to_host(box.box_us(now)) == pytest.approx(now, abs=0.002)
+        dev.arm()
+        dev.led("PRBS", 40, 12, 3)
+        edges = [dev.next_event(2.0) for _ in range(3)]
+        for e in edges:
+            true_t = next(
+                t for t, v in box.edges_host_s if v == e.value and abs(t - e.t_host_s) < 0.01
+            )
+            assert e.t_host_s == pytest.approx(true_t, abs=0.002)
+            assert e.source == "LED"
+        with pytest.raises(SyncBoxError, match="refused"):
+            dev.led("BLINK")
+    finally:
+        dev.close()
+
+
+def test_bad_checksum_and_split_lines(box):
+    dev = SyncBox(str(box.link_path), sync_rounds=2)
+    try:
+        box.split_next = True
+        dev.request("PING")
+        box.corrupt_next = True
+        with pytest.raises(SyncBoxError, match="no reply"):
+            dev.reply_timeout_s = 0.3
+            dev.request("PING")
+        assert dev.stats.bad_lines == 1
+    finally:
+        dev.close()
+
+
+def test_second_exclusive_open_fails(box):
+    dev = SyncBox(str(box.link_path), sync_rounds=1)
+    try:
+        with pytest.raises(SyncBoxError, match="cannot open"):
+            SyncBox(str(box.link_path), sync_rounds=1)
+    finally:
+        dev.close()
+
+
+def test_disconnect_then_replug_recovers(box):
+    dev = SyncBox(str(box.link_path), sync_rounds=2)
+    try:
+        box.disconnect()
+        deadline = time.monotonic() + 3
+        while dev.connected and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert not dev.connected and dev.stats.disconnects == 1
+        with pytest.raises(SyncBoxError, match="not connected"):
+            dev.request("PING")
+        box.replug()
+        deadline = time.monotonic() + 5
+        while not (dev.connected and dev.stats.reconnects == 1) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.2)  # handshake
+        assert dev.request("PING").kind == "PONG"
+        assert len(dev.stats.gaps) == 1
+    finally:
+        dev.close()
