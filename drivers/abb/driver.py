@@ -1,0 +1,288 @@
+"""The ABB driver: positions with MoveL over RWS, streams trajectories as an EGM pose session.
+
+It talks to the StereotapLab RAPID module (drivers/abb/rapid/): PERS data carry the command and
+its arguments, `st_ack` acknowledges, the DO `stop_egm` ends an EGM session. Every target and every
+streamed setpoint passes the MotionGuard first; every exit path leaves the robot stopped.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import logging
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from drivers.abb import rapid_data as rd
+from drivers.abb.egm import EgmClient
+from drivers.abb.rws import Rws1Client, RwsClient
+from drivers.robot import ControllerState, RobotError, RobotNotReady, StreamLog
+from drivers.safety import MotionGuard
+from protocol.errors import ConfigError
+from protocol.pose import Pose
+from protocol.records import RobotSample
+from protocol.rig import RobotConfig, SafetyLimits
+from protocol.trajectory import Trajectory
+
+log = logging.getLogger(__name__)
+
+CMD_MOVEL, CMD_EGM_POSE = 1, 3
+STOP_EGM_SIGNAL = "Local/DRV_1/stop_egm"
+_SETTLE_S = 0.2  # keep streaming the final setpoint this long after the trajectory ends
+PREROLL_S = 0.6  # hold the start point while EGM ramps in (the profile's ramp time is 0.5 s)
+
+
+class AbbRobot:
+    """An IRC5 with the StereotapLab module, over RWS 1.0 and EGM (implements drivers.robot.Robot)."""
+
+    def __init__(
+        self,
+        config: RobotConfig,
+        limits: SafetyLimits,
+        egm_bind_host: str | None = None,
+        egm_timeout_s: float = 1.0,
+    ):
+        self.config = config
+        self.guard = MotionGuard(limits)
+        self._egm_bind_host = egm_bind_host if egm_bind_host is not None else _bind_host_for(config.host)
+        self._egm_timeout_s = egm_timeout_s
+        self._rws: RwsClient | None = None
+        self._egm: EgmClient | None = None
+        self._streaming = False
+
+    # --- connection ---------------------------------------------------------------------------
+    def connect(self) -> None:
+        """Log in over RWS, check motors/mode and the RAPID module, start it, open the EGM port."""
+        cfg = self.config
+        if cfg.rws_version != 1:
+            raise ConfigError(
+                "robot.rws_version: only RWS 1.0 (IRC5, RobotWare 6) is implemented; "
+                "RobotWare 7 needs an RWS 2.0 client behind drivers.abb.rws.RwsClient"
+            )
+        rws = Rws1Client(
+            cfg.host,
+            cfg.rws_port,
+            cfg.credentials.username,
+            cfg.credentials.resolve_password().get_secret_value(),
+            task=cfg.task,
+            mechunit=cfg.mechunit,
+            timeout_s=cfg.connect_timeout_s,
+        )
+        rws.login()
+        self._rws = rws
+        try:
+            self._require_ready(self.state())
+            try:
+                rws.get_variable("st_ack")
+            except RobotError as err:
+                raise RobotNotReady(
+                    f"the StereotapLab RAPID module is not loaded in {cfg.task}: {err}"
+                ) from None
+            if rws.execution() != "running":
+                rws.start()
+            self._egm = EgmClient(cfg.egm_port, self._egm_bind_host)
+        except BaseException:
+            self._rws = None
+            rws.close()
+            raise
+        log.info("ABB robot ready at %s (EGM port %d)", cfg.host, self._egm.port)
+
+    def close(self) -> None:
+        """Stop, log out and close the EGM socket."""
+        if self._rws is not None:
+            if self._streaming:
+                self.stop()
+            self._rws.close()
+            self._rws = None
+        if self._egm is not None:
+            self._egm.close()
+            self._egm = None
+
+    def __enter__(self) -> AbbRobot:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def rws(self) -> RwsClient:
+        """The RWS client (connected)."""
+        if self._rws is None:
+            raise RobotError("not connected: call connect() first")
+        return self._rws
+
+    def state(self) -> ControllerState:
+        """Motors, mode and execution as RWS reports them."""
+        ctrl, mode, execution = self.rws.ctrlstate(), self.rws.opmode(), self.rws.execution()
+        return ControllerState(
+            motors_on=ctrl == "motoron",
+            auto_mode=mode == "AUTO",
+            program_running=execution == "running",
+            detail=f"ctrlstate={ctrl} opmode={mode} execution={execution}",
+        )
+
+    @staticmethod
+    def _require_ready(state: ControllerState) -> None:
+        problems = state.problems()
+        if problems:
+            raise RobotNotReady(f"robot not ready: {', '.join(problems)} ({state.detail})")
+
+    def _prepare_motion(self) -> None:
+        state = self.state()
+        self._require_ready(state)
+        if not state.program_running:
+            self.rws.start()
+
+    def current_pose(self) -> RobotSample:
+        """tool0 now (RWS robtarget), stamped on the host clock at the answer's arrival."""
+        pose = self.rws.robtarget()
+        t = time.monotonic()
+        return RobotSample(t_host_s=t, t_robot_s=t, pose=pose)
+
+    # --- motion ---------------------------------------------------------------------------------
+    def _command(self, cmd: int, timeout_s: float) -> None:
+        rws = self.rws
+        ack = rd.numbers(rws.get_variable("st_ack"))[0]
+        rws.set_variable("st_cmd", rd.num(cmd))
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if rd.numbers(rws.get_variable("st_ack"))[0] != ack:
+                error = rd.parse_string(rws.get_variable("st_error"))
+                if error:
+                    raise RobotError(f"the controller reported: {error}")
+                return
+            if rws.execution() != "running":
+                raise RobotError("RAPID execution stopped during the command")
+            time.sleep(0.02)
+        self.stop()
+        raise RobotError(f"command {cmd} not acknowledged within {timeout_s:.1f} s: robot stopped")
+
+    def move_to(self, pose: Pose, speed_mm_s: float) -> None:
+        """MoveL to `pose` (tool0, base frame) at `speed_mm_s`; blocks until it is reached."""
+        start = self.current_pose().pose
+        self.guard.check_move(start, pose, speed_mm_s)
+        self._prepare_motion()
+        rws = self.rws
+        rws.set_variable("st_error", rd.string(""))
+        rws.set_variable("st_target", rd.robtarget(pose))
+        rws.set_variable("st_speed", rd.speeddata(speed_mm_s))
+        dist = float(np.linalg.norm(pose.position - start.position))
+        self._command(CMD_MOVEL, timeout_s=dist / speed_mm_s + 10.0)
+
+    def stop(self) -> None:
+        """End any EGM session and stop RAPID execution (the robot holds where it is)."""
+        rws = self.rws
+        try:
+            rws.set_signal(STOP_EGM_SIGNAL, 1)
+        except RobotError as err:
+            log.warning("could not set %s: %s", STOP_EGM_SIGNAL, err)
+        rws.stop()
+        self._streaming = False
+        log.info("robot stopped")
+
+    def follow(
+        self, trajectory: Trajectory, on_sample: Callable[[RobotSample], None] | None = None
+    ) -> StreamLog:
+        """Stream `trajectory` over EGM at the robot's rate, holding the current orientation."""
+        start = self.current_pose().pose
+        t_s, p_mm = trajectory.t_s, trajectory.position_mm
+        self.guard.check_path(t_s, p_mm, start_mm=start.position)
+        self._prepare_motion()
+        egm = self._egm
+        if egm is None:
+            raise RobotError("not connected: call connect() first")
+        rws = self.rws
+        cfg = self.config
+        log_ = StreamLog(on_sample=on_sample)
+        v_mm_s = np.gradient(p_mm, t_s, axis=0)
+        rws.set_variable("st_error", rd.string(""))
+        rws.set_variable("st_egm_rate_ms", rd.num(max(4, 4 * round(1000.0 / cfg.egm_rate_hz / 4))))
+        rws.set_variable("st_egm_timeout_s", rd.num(self._egm_timeout_s))
+        rws.set_signal(STOP_EGM_SIGNAL, 0)
+        egm.flush()
+        rws.set_variable("st_cmd", rd.num(CMD_EGM_POSE))
+        self._streaming = True
+        log_.event(time.monotonic(), "start", f"EGM pose session, {trajectory.duration_s:.1f} s")
+        try:
+            self._stream(egm, trajectory, v_mm_s, start, log_)
+        except BaseException as err:
+            log_.abort(time.monotonic(), f"interrupted: {type(err).__name__}: {err}")
+            self.stop()
+            raise
+        if log_.aborted:
+            self.stop()
+        else:
+            self._end_session(log_)
+        return log_
+
+    def _stream(
+        self, egm: EgmClient, traj: Trajectory, v_mm_s: np.ndarray, start: Pose, log_: StreamLog
+    ) -> None:
+        first = egm.receive(self.config.connect_timeout_s)
+        if first is None:
+            log_.abort(time.monotonic(), "no EGM data from the robot: check the UDPUC device and port")
+            return
+        t0 = first.t_host_s + PREROLL_S
+        log_.t_start_s = t0
+        fb = first
+        timeout = self.config.feedback_timeout_s
+        stale = egm.stale
+        while True:
+            t = fb.t_host_s - t0
+            log_.feedback(
+                RobotSample(fb.t_host_s, fb.t_robot_s, fb.pose, fb.seq),
+                fb.t_host_s - fb.t_robot_s,
+                skipped=egm.stale - stale,
+            )
+            stale = egm.stale
+            if not fb.motors_on:
+                log_.abort(fb.t_host_s, "motors went off during the run")
+                return
+            if t > traj.duration_s + _SETTLE_S:
+                return
+            target = traj.position_at(min(max(t, 0.0), traj.duration_s))
+            velocity = (
+                np.array([np.interp(t, traj.t_s, v_mm_s[:, k]) for k in range(3)])
+                if 0.0 <= t < traj.duration_s
+                else np.zeros(3)
+            )
+            self.guard.check_setpoint(target, velocity)
+            egm.send_pose(start.with_position(target), velocity)
+            log_.command(fb.t_host_s, target)
+            nxt = egm.receive(timeout)
+            if nxt is None:
+                log_.abort(
+                    time.monotonic(),
+                    f"EGM feedback lost: no datagram for {timeout * 1000:.0f} ms at t={t:.3f} s",
+                )
+                return
+            fb = nxt
+
+    def _end_session(self, log_: StreamLog) -> None:
+        rws = self.rws
+        ack = rd.numbers(rws.get_variable("st_ack"))[0]
+        rws.set_signal(STOP_EGM_SIGNAL, 1)
+        end = time.monotonic() + 5.0
+        while time.monotonic() < end:
+            if rd.numbers(rws.get_variable("st_ack"))[0] != ack:
+                break
+            time.sleep(0.02)
+        else:
+            log_.abort(time.monotonic(), "EGM session did not end when asked")
+            self.stop()
+            return
+        self._streaming = False
+        error = rd.parse_string(rws.get_variable("st_error"))
+        if error:
+            log_.abort(time.monotonic(), f"the controller reported: {error}")
+        log_.event(time.monotonic(), "end", f"{len(log_.samples)} samples, {log_.lost} lost")
+
+
+def _bind_host_for(controller_host: str) -> str:
+    """Listen on loopback for a local controller (mock, virtual controller), else everywhere."""
+    try:
+        return "127.0.0.1" if ipaddress.ip_address(controller_host).is_loopback else ""
+    except ValueError:
+        return "127.0.0.1" if controller_host == "localhost" else ""

@@ -1,0 +1,146 @@
+"""EGM client on the project's own schema: newest datagram per cycle, host-clock stamps, loss counts.
+
+The robot sends EgmRobot first (every 4 ms); the client answers each with an EgmSensor pose. Each
+`receive` drains the socket and keeps only the newest datagram (older ones are counted as stale),
+stamps arrival with time.monotonic() and maps the robot's `header.tm` onto the host clock.
+"""
+
+from __future__ import annotations
+
+import logging
+import select
+import socket
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.abb import egm_schema as pb
+from drivers.robot import ClockMap
+from protocol.pose import Pose
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class EgmFeedback:
+    """One EgmRobot datagram as the driver uses it."""
+
+    t_host_s: float
+    t_robot_s: float  # robot clock (header.tm, unwrapped) mapped onto the host clock
+    seq: int
+    pose: Pose
+    joints_deg: tuple[float, ...]
+    motors_on: bool
+    guiding: bool  # MCI running (EGMRunPose/Joint active)
+    converged: bool
+    clock_latency_s: float  # host UNIX time minus feedBack.time (meaningful only with synced clocks)
+
+
+class EgmClient:
+    """The sensor side of one EGM channel (UDP, robot sends first)."""
+
+    def __init__(self, port: int, bind_host: str = ""):
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.bind((bind_host, port))
+        self._sock.setblocking(False)
+        self._robot_addr: tuple[str, int] | None = None
+        self._seq = 0
+        self.clock = ClockMap()
+        self._tm_last: int | None = None
+        self._tm_wraps = 0
+        self.received = 0
+        self.stale = 0
+
+    @property
+    def port(self) -> int:
+        """The local UDP port."""
+        return self._sock.getsockname()[1]
+
+    def close(self) -> None:
+        """Release the socket."""
+        self._sock.close()
+
+    def flush(self) -> None:
+        """Drop every queued datagram (before a new session)."""
+        while True:
+            try:
+                self._sock.recvfrom(65536)
+            except (BlockingIOError, OSError):
+                return
+
+    def receive(self, timeout_s: float) -> EgmFeedback | None:
+        """The newest EgmRobot within `timeout_s`, or None when the robot stayed silent."""
+        readable, _, _ = select.select([self._sock], [], [], timeout_s)
+        if not readable:
+            return None
+        newest: tuple[bytes, tuple[str, int], float] | None = None
+        while True:
+            try:
+                data, addr = self._sock.recvfrom(65536)
+            except (BlockingIOError, OSError):
+                break
+            if newest is not None:
+                self.stale += 1
+            newest = (data, addr, time.monotonic())
+        if newest is None:
+            return None
+        data, addr, t_host = newest
+        msg = pb.EgmRobot()
+        try:
+            msg.ParseFromString(data)
+        except Exception:
+            log.warning("EGM: unparsable datagram from %s", addr)
+            return None
+        self._robot_addr = addr
+        self.received += 1
+        return self._feedback(msg, t_host)
+
+    def _feedback(self, msg, t_host: float) -> EgmFeedback:
+        tm = int(msg.header.tm)
+        if self._tm_last is not None and tm < self._tm_last - 2**31:
+            self._tm_wraps += 1
+        self._tm_last = tm
+        t_robot = (tm + self._tm_wraps * 2**32) / 1000.0
+        fb = msg.feedBack
+        c = fb.cartesian
+        pose = Pose(
+            (c.pos.x, c.pos.y, c.pos.z), (c.orient.u0, c.orient.u1, c.orient.u2, c.orient.u3)
+        )
+        clock_latency = float("nan")
+        if fb.HasField("time"):
+            clock_latency = time.time() - (fb.time.sec + fb.time.usec * 1e-6)
+        return EgmFeedback(
+            t_host_s=t_host,
+            t_robot_s=self.clock.update(t_host, t_robot),
+            seq=int(msg.header.seqno),
+            pose=pose,
+            joints_deg=tuple(fb.joints.joints),
+            motors_on=msg.motorState.state == pb.MOTORS_ON,
+            guiding=msg.mciState.state == pb.MCI_RUNNING,
+            converged=bool(msg.mciConvergenceMet),
+            clock_latency_s=clock_latency,
+        )
+
+    def send_pose(self, pose: Pose, velocity_mm_s: np.ndarray | None = None) -> bool:
+        """Send a pose reference (and optional TCP speed feed-forward); False before the robot spoke."""
+        if self._robot_addr is None:
+            return False
+        self._seq += 1
+        msg = pb.EgmSensor()
+        msg.header.seqno = self._seq & 0xFFFFFFFF
+        msg.header.tm = int(time.monotonic() * 1000.0) & 0xFFFFFFFF
+        msg.header.mtype = pb.MSGTYPE_CORRECTION
+        cart = msg.planned.cartesian
+        cart.pos.x, cart.pos.y, cart.pos.z = (float(v) for v in pose.position_mm)
+        cart.orient.u0, cart.orient.u1, cart.orient.u2, cart.orient.u3 = (
+            float(v) for v in pose.quat_wxyz
+        )
+        if velocity_mm_s is not None:
+            msg.speedRef.cartesians.value.extend([*(float(v) for v in velocity_mm_s), 0.0, 0.0, 0.0])
+        try:
+            self._sock.sendto(msg.SerializeToString(), self._robot_addr)
+        except OSError as err:
+            log.warning("EGM send failed: %s", err)
+            return False
+        return True
