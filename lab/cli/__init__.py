@@ -19,7 +19,12 @@ app = typer.Typer(
 )
 
 # Each module defines `register(app: typer.Typer) -> None`.
-COMMAND_MODULES: tuple[str, ...] = ("lab.cli.calibration", "lab.cli.evaluate")
+COMMAND_MODULES: tuple[str, ...] = (
+    "lab.cli.calibration",
+    "lab.cli.evaluate",
+    "lab.cli.tracking",
+    "lab.cli.recording",
+)
 
 
 @app.callback()

@@ -1,0 +1,30 @@
+"""`stereotap replay`: re-track a recorded run offline."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from lab.recording.reader import RunReader
+from lab.recording.replay import retrack
+
+
+def replay(
+    run: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="the run folder")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="folder for the new tracks")],
+    backend: Annotated[str, typer.Option("--backend", "-b", help="tracking backend")] = "auto",
+) -> None:
+    """Re-track RUN's recorded frames with BACKEND; writes OUT/tracks.jsonl and OUT/retrack.json."""
+    reader = RunReader(run)
+    if reader.status != "complete":
+        print(f"note: {run} is {reader.status}; re-tracking the frames it holds")
+    samples = retrack(run, backend, out)
+    valid = sum(s.valid for s in samples)
+    print(f"{len(samples)} track samples ({valid} valid) from {run} -> {out / 'tracks.jsonl'}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the recording commands."""
+    app.command("replay")(replay)
