@@ -1,0 +1,240 @@
+"""`stereotap stereo-match`, `track2d` and `track`: the tracking backends on files."""
+
+from __future__ import annotations
+
+import csv
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Annotated
+
+import cv2
+import numpy as np
+import typer
+
+from protocol.calibration import StereoCalibration
+from protocol.errors import ConfigError
+from protocol.records import FrameMeta, StereoFrame, TrackSample
+from tracking.backends import (
+    BACKENDS,
+    BackendUnavailableError,
+    make_point_tracker,
+    make_stereo_matcher,
+)
+from tracking.geometry import StereoGeometry
+from tracking.interfaces import check_points
+from tracking.queries import centre_template, grid_points
+from tracking.tracker3d import Tracker3D
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+_BACKEND_HELP = f"tracking backend: {', '.join(BACKENDS)}"
+
+
+class InputError(ValueError):
+    """A file given on the command line is missing, unreadable or malformed."""
+
+
+def read_points_csv(path: Path) -> np.ndarray:
+    """(N, 2) points from a CSV file with columns x, y (a header row is required)."""
+    if not path.is_file():
+        raise InputError(f"{path}: points file not found")
+    with path.open(newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh)
+        if reader.fieldnames is None or not {"x", "y"} <= set(reader.fieldnames):
+            raise InputError(f"{path}: needs a header with columns x,y")
+        try:
+            rows = [(float(r["x"]), float(r["y"])) for r in reader]
+        except (TypeError, ValueError) as err:
+            raise InputError(f"{path}: line {reader.line_num}: not a number ({err})") from None
+    if not rows:
+        raise InputError(f"{path}: no points")
+    return np.array(rows, dtype=np.float64)
+
+
+def write_csv(path: Path, header: list[str], rows: list[list[object]]) -> None:
+    """Write rows (floats rounded to 4 decimals) under a header."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(header)
+        for row in rows:
+            writer.writerow([f"{v:.4f}" if isinstance(v, float) else v for v in row])
+
+
+def read_image(path: Path) -> np.ndarray:
+    """A BGR image from disk, or a clear error."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise InputError(f"{path}: not a readable image")
+    return image
+
+
+def read_frames(source: Path) -> Iterator[np.ndarray]:
+    """Frames of a video file, or the images of a folder in name order."""
+    if source.is_dir():
+        files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise InputError(f"{source}: no images in folder")
+        for f in files:
+            yield read_image(f)
+        return
+    if not source.is_file():
+        raise InputError(f"{source}: no such video file or folder")
+    cap = cv2.VideoCapture(str(source))
+    try:
+        ok, frame = cap.read()
+        if not ok:
+            raise InputError(f"{source}: not a readable video")
+        while ok:
+            yield frame
+            ok, frame = cap.read()
+    finally:
+        cap.release()
+
+
+def read_stereo_sequence(source: Path, fps: float) -> Iterator[StereoFrame]:
+    """Pairs from a recording run folder (manifest.json) or from left_*/right_* images of a
+    folder, in name order, timed at `fps` when no timestamps are recorded."""
+    if (source / "manifest.json").is_file():
+        from lab.recording.reader import RunReader
+
+        yield from RunReader(source).frames()
+        return
+    lefts = sorted(p for p in source.glob("left_*") if p.suffix.lower() in IMAGE_SUFFIXES)
+    rights = sorted(p for p in source.glob("right_*") if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not source.is_dir() or not lefts:
+        raise InputError(f"{source}: not a run folder or a folder of left_*/right_* images")
+    if [p.name[5:] for p in lefts] != [p.name[6:] for p in rights]:
+        raise InputError(f"{source}: left_* and right_* images do not pair up one to one")
+    for i, (lp, rp) in enumerate(zip(lefts, rights, strict=True)):
+        t_s = i / fps
+        yield StereoFrame(read_image(lp), read_image(rp), FrameMeta(i, t_s, t_s, i, i))
+
+
+def _fail(err: Exception) -> None:
+    print(f"error: {err}", file=sys.stderr)
+    raise typer.Exit(2)
+
+
+_ERRORS = (ValueError, ConfigError, BackendUnavailableError, OSError)
+
+
+def stereo_match(
+    left: Annotated[Path, typer.Argument(help="rectified left image")],
+    right: Annotated[Path, typer.Argument(help="rectified right image")],
+    points: Annotated[Path, typer.Option("--points", help="CSV with x,y in left pixels")],
+    out: Annotated[Path, typer.Option("--out", help="CSV to write x,y,x_right,y_right,score")],
+    backend: Annotated[str, typer.Option("--backend", help=_BACKEND_HELP)] = "classical",
+) -> None:
+    """Find left-image points in the right image of a rectified pair."""
+    try:
+        pts = read_points_csv(points)
+        left_img, right_img = read_image(left), read_image(right)
+        result = make_stereo_matcher(backend).match(left_img, right_img, pts)
+    except _ERRORS as err:
+        _fail(err)
+        return
+    rows: list[list[object]] = []
+    for (x, y), (xr, yr), s, v in zip(
+        pts, result.points_right_xy, result.score, result.valid, strict=True
+    ):
+        rows.append([float(x), float(y), float(xr) if v else "", float(yr) if v else "", float(s)])
+    write_csv(out, ["x", "y", "x_right", "y_right", "score"], rows)
+    print(f"{int(np.count_nonzero(result.valid))}/{len(pts)} points matched -> {out}")
+
+
+def track2d(
+    frames: Annotated[Path, typer.Argument(help="video file or folder of images in name order")],
+    points: Annotated[Path, typer.Option("--points", help="CSV with x,y on the first frame")],
+    out: Annotated[Path, typer.Option("--out", help="CSV to write frame,point,x,y,visible,score")],
+    backend: Annotated[str, typer.Option("--backend", help=_BACKEND_HELP)] = "classical",
+) -> None:
+    """Track points through a video or an image sequence."""
+    rows: list[list[object]] = []
+    try:
+        pts = read_points_csv(points)
+        stream = read_frames(frames)
+        first = next(stream)
+        check_points(pts, first.shape, f"{points}: points")
+        tracker = make_point_tracker(backend)
+        results = [tracker.initialize(first, pts)]
+        for frame in stream:
+            if frame.shape != first.shape:
+                raise InputError(
+                    f"{frames}: frame sizes differ ({frame.shape[1]}x{frame.shape[0]} "
+                    f"vs {first.shape[1]}x{first.shape[0]})"
+                )
+            results.extend(tracker.update(frame))
+        results.extend(tracker.flush())
+    except _ERRORS as err:
+        _fail(err)
+        return
+    for r in results:
+        for k, ((x, y), v, s) in enumerate(zip(r.points_xy, r.visible, r.score, strict=True)):
+            rows.append([r.frame_index, k, float(x), float(y), int(bool(v)), float(s)])
+    write_csv(out, ["frame", "point", "x", "y", "visible", "score"], rows)
+    print(f"{len(results)} frames x {len(pts)} points -> {out}")
+
+
+def track(
+    sequence: Annotated[
+        Path, typer.Argument(help="run folder, or folder of left_*/right_* images")
+    ],
+    calib: Annotated[
+        Path, typer.Option("--calib", help="stereo calibration (OpenCV YAML or JSON)")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="CSV of the 3D track (mm, camera frame)")],
+    points: Annotated[
+        Path | None, typer.Option("--points", help="CSV x,y raw left query points")
+    ] = None,
+    grid: Annotated[
+        int, typer.Option("--grid", help="n for an n x n grid in the centre template")
+    ] = 3,
+    template_px: Annotated[int, typer.Option("--template-px", help="centre template side")] = 100,
+    fps: Annotated[float, typer.Option("--fps", help="frame rate of an image folder")] = 30.0,
+    backend: Annotated[str, typer.Option("--backend", help=_BACKEND_HELP)] = "classical",
+) -> None:
+    """3D track of a stereo sequence: median query-point position per frame."""
+    samples: list[TrackSample] = []
+    try:
+        geometry = StereoGeometry(StereoCalibration.load(calib))
+        tracker = Tracker3D(geometry, make_point_tracker(backend), make_stereo_matcher(backend))
+        stream = read_stereo_sequence(sequence, fps)
+        first = next(stream, None)
+        if first is None:
+            raise InputError(f"{sequence}: no frames")
+        query = (
+            read_points_csv(points)
+            if points is not None
+            else grid_points(centre_template(first.left.shape, template_px), grid)
+        )
+        samples.append(tracker.initialize(first, query))
+        for frame in stream:
+            samples.extend(tracker.update(frame))
+        samples.extend(tracker.flush())
+    except _ERRORS as err:
+        _fail(err)
+        return
+    rows: list[list[object]] = [
+        [
+            s.frame_seq,
+            float(s.t_s),
+            *(float(v) for v in s.position_mm),
+            s.n_inliers,
+            s.n_points,
+            float(1e3 * s.latency_s.get("total_s", float("nan"))),
+        ]
+        for s in samples
+    ]
+    header = ["frame", "t_s", "x_mm", "y_mm", "z_mm", "n_inliers", "n_points", "latency_ms"]
+    write_csv(out, header, rows)
+    lost = sum(1 for s in samples if not s.valid)
+    print(f"{len(samples)} frames tracked ({lost} without an inlier) -> {out}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the tracking commands to the `stereotap` app."""
+    app.command("stereo-match")(stereo_match)
+    app.command("track2d")(track2d)
+    app.command("track")(track)

@@ -1,0 +1,48 @@
+"""Which per-point 3D estimates to trust in a frame: stereo/temporal flags, epipolar residual,
+confidence, and a median-absolute-deviation test on each axis."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_MAD_TO_SIGMA = 1.4826
+
+
+@dataclass(frozen=True)
+class OutlierRules:
+    """Thresholds for rejecting points; `mad_k` is in robust standard deviations."""
+
+    max_epipolar_px: float = 1.5
+    min_score: float = 0.5
+    mad_k: float = 3.5
+    mad_floor_mm: float = 0.2
+
+
+def mad_inliers(values: np.ndarray, k: float, floor: float) -> np.ndarray:
+    """Rows of (N, D) `values` within k robust sigmas of the median on every axis."""
+    med = np.median(values, axis=0)
+    dev = np.abs(values - med)
+    sigma = np.maximum(_MAD_TO_SIGMA * np.median(dev, axis=0), floor)
+    return np.all(dev <= k * sigma, axis=1)
+
+
+def select_inliers(
+    displacement_mm: np.ndarray,
+    ok: np.ndarray,
+    score: np.ndarray,
+    epipolar_px: np.ndarray,
+    rules: OutlierRules,
+) -> np.ndarray:
+    """Boolean inlier mask over points given their 3D displacements and diagnostics."""
+    keep = (
+        ok
+        & np.all(np.isfinite(displacement_mm), axis=1)
+        & (score >= rules.min_score)
+        & (epipolar_px <= rules.max_epipolar_px)
+    )
+    if np.count_nonzero(keep) >= 3:
+        idx = np.flatnonzero(keep)
+        keep[idx] = mad_inliers(displacement_mm[idx], rules.mad_k, rules.mad_floor_mm)
+    return keep

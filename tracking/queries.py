@@ -1,0 +1,85 @@
+"""Where to put the query points: a grid in a template, inside a polygon/mask, or at the most
+trackable (Shi-Tomasi) points of the template."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from tracking.classical.patches import to_grey
+
+
+def centre_template(image_shape: tuple[int, ...], size_px: int = 100) -> tuple[int, int, int, int]:
+    """(x0, y0, width, height) of a size x size template at the image centre."""
+    h, w = image_shape[:2]
+    return (w - size_px) // 2, (h - size_px) // 2, size_px, size_px
+
+
+def grid_points(template: tuple[int, int, int, int], n: int = 3) -> np.ndarray:
+    """An n x n grid over the template, cell-centred, as (n*n, 2) pixels (x, y)."""
+    if n < 1:
+        raise ValueError(f"grid size must be >= 1, got {n}")
+    x0, y0, w, h = template
+    xs = x0 + (np.arange(n) + 0.5) * w / n - 0.5
+    ys = y0 + (np.arange(n) + 0.5) * h / n - 0.5
+    gx, gy = np.meshgrid(xs, ys)
+    return np.column_stack([gx.ravel(), gy.ravel()])
+
+
+def polygon_mask(polygon_xy: np.ndarray, image_shape: tuple[int, ...]) -> np.ndarray:
+    """A uint8 mask (255 inside) of a polygon given in pixels."""
+    poly = np.asarray(polygon_xy, dtype=np.float64)
+    if poly.ndim != 2 or poly.shape[1] != 2 or len(poly) < 3:
+        raise ValueError("a polygon needs at least 3 (x, y) vertices")
+    mask = np.zeros(image_shape[:2], dtype=np.uint8)
+    cv2.fillPoly(mask, [np.round(poly).astype(np.int32)], 255)
+    return mask
+
+
+def grid_in_mask(mask: np.ndarray, n: int = 3) -> np.ndarray:
+    """An n x n grid over the mask's bounding box, keeping the points that fall inside it."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        raise ValueError("the mask is empty")
+    box = (int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1))
+    pts = grid_points(box, n)
+    ix = np.clip(np.round(pts).astype(int), 0, [mask.shape[1] - 1, mask.shape[0] - 1])
+    inside = pts[mask[ix[:, 1], ix[:, 0]] > 0]
+    if len(inside) == 0:
+        raise ValueError("no grid point falls inside the mask")
+    return inside
+
+
+def trackable_points(
+    image: np.ndarray,
+    mask: np.ndarray,
+    count: int,
+    min_distance_px: float | None = None,
+    block_size: int = 7,
+) -> np.ndarray:
+    """The `count` strongest Shi-Tomasi corners inside the mask, spread at least
+    `min_distance_px` apart (default: so that `count` points could tile the mask)."""
+    area = float(np.count_nonzero(mask))
+    if area == 0:
+        raise ValueError("the mask is empty")
+    if min_distance_px is None:
+        min_distance_px = 0.5 * np.sqrt(area / count)
+    corners = cv2.goodFeaturesToTrack(
+        to_grey(image), maxCorners=count, qualityLevel=1e-3, minDistance=float(min_distance_px),
+        mask=mask, blockSize=block_size,
+    )  # fmt: skip
+    if corners is None:
+        raise ValueError("no trackable point inside the mask")
+    pts = corners.reshape(-1, 2).astype(np.float64)
+    return cv2.cornerSubPix(
+        to_grey(image), pts.astype(np.float32).reshape(-1, 1, 2), (3, 3), (-1, -1),
+        (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.01),
+    ).reshape(-1, 2).astype(np.float64)  # fmt: skip
+
+
+def template_mask(image_shape: tuple[int, ...], template: tuple[int, int, int, int]) -> np.ndarray:
+    """A uint8 mask of a rectangular template."""
+    x0, y0, w, h = template
+    mask = np.zeros(image_shape[:2], dtype=np.uint8)
+    mask[max(y0, 0) : y0 + h, max(x0, 0) : x0 + w] = 255
+    return mask

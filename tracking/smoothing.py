@@ -1,0 +1,56 @@
+"""Optional fixed-lag smoothing of the 3D track: a local linear fit centred on each sample,
+which holds `half_window` samples back (the 3D tracker adds that delay to the reported latency)."""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import replace
+
+import numpy as np
+
+from protocol.records import TrackSample
+
+
+def _local_linear(t_s: np.ndarray, xyz: np.ndarray, t0: float) -> np.ndarray:
+    """Value at t0 of a least-squares line through (t_s, xyz) on each axis."""
+    if len(t_s) < 2:
+        return xyz[0]
+    A = np.column_stack([np.ones(len(t_s)), t_s - t0])
+    coef, *_ = np.linalg.lstsq(A, xyz, rcond=None)
+    return coef[0]
+
+
+class FixedLagSmoother:
+    """Smooths valid samples over +-`half_window` neighbours; invalid ones pass unchanged."""
+
+    def __init__(self, half_window: int) -> None:
+        if half_window < 0:
+            raise ValueError("half_window must be >= 0")
+        self.half_window = half_window
+        self._buf: deque[TrackSample] = deque()
+        self._done: deque[TrackSample] = deque(maxlen=half_window)
+
+    def push(self, sample: TrackSample) -> list[TrackSample]:
+        """Add a sample; returns the sample `half_window` back once its neighbours are in."""
+        self._buf.append(sample)
+        if len(self._buf) <= self.half_window:
+            return []
+        return [self._emit()]
+
+    def flush(self) -> list[TrackSample]:
+        """Emit what is held back, fitted on the neighbours that exist."""
+        out = []
+        while self._buf:
+            out.append(self._emit())
+        return out
+
+    def _emit(self) -> TrackSample:
+        centre = self._buf.popleft()
+        hood = [s for s in (*self._done, centre, *list(self._buf)[: self.half_window]) if s.valid]
+        self._done.append(centre)
+        if not centre.valid or self.half_window == 0:
+            return centre
+        t = np.array([s.t_s for s in hood])
+        xyz = np.array([s.position_mm for s in hood])
+        pos = _local_linear(t, xyz, centre.t_s)
+        return replace(centre, position_mm=(float(pos[0]), float(pos[1]), float(pos[2])))

@@ -1,0 +1,253 @@
+"""The 3D tracker: a temporal point tracker on the raw left stream, a stereo matcher on locally
+rectified bands, triangulation, outlier rejection and the per-axis median -> TrackSample.
+
+Coordinates: the temporal tracker works in raw (distorted) left pixels, so no full frame is ever
+remapped; each frame's points are rectified as points, and only the box of rows/columns around
+them is remapped (left and right, sharing one origin) for the stereo matcher.
+The position is the median query-ensemble position: the median initial 3D position plus the
+per-axis median of each inlier's displacement from its own initial 3D position, so that dropping
+or regaining a point does not shift the track by the spacing between points.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from protocol.records import StereoFrame, TrackSample
+from tracking.bands import BandRectifier, clip_box
+from tracking.geometry import StereoGeometry
+from tracking.interfaces import PointTracker, StereoMatcher, TrackResult, check_pair, check_points
+from tracking.outliers import OutlierRules, select_inliers
+from tracking.queries import centre_template, grid_points
+from tracking.smoothing import FixedLagSmoother
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PointEstimates:
+    """Per-point diagnostics of one frame (rectified pixels, camera-frame mm)."""
+
+    frame_seq: int
+    left_rect_px: np.ndarray
+    right_rect_px: np.ndarray
+    points_cam_mm: np.ndarray
+    inliers: np.ndarray
+
+
+@dataclass
+class _Pending:
+    frame: StereoFrame
+    arrived_s: float
+    temporal_s: float = 0.0
+
+
+@dataclass
+class Tracker3D:
+    """Tracks query points through raw stereo frames and emits one TrackSample per frame.
+
+    Windowed temporal trackers return results late; frames are kept until their results arrive.
+    `depth_range_mm` bounds the stereo search; `smoothing_half_window` > 0 adds a fixed-lag
+    smoother whose delay shows in `latency_s["total_s"]`.
+    """
+
+    geometry: StereoGeometry
+    tracker: PointTracker
+    matcher: StereoMatcher
+    rules: OutlierRules = field(default_factory=OutlierRules)
+    depth_range_mm: tuple[float, float] = (40.0, 400.0)
+    patch_margin_px: int = 24
+    smoothing_half_window: int = 0
+    last_points: PointEstimates | None = field(default=None, init=False)
+    _bands: BandRectifier = field(init=False, repr=False)
+    _pending: dict[int, _Pending] = field(default_factory=dict, init=False, repr=False)
+    _next_index: int = field(default=0, init=False, repr=False)
+    _ref_mm: np.ndarray | None = field(default=None, init=False, repr=False)
+    _centre_mm: np.ndarray | None = field(default=None, init=False, repr=False)
+    _smoother: FixedLagSmoother | None = field(default=None, init=False, repr=False)
+    _arrivals: dict[int, float] = field(default_factory=dict, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._bands = BandRectifier(self.geometry)
+        z_lo, z_hi = self.depth_range_mm
+        fb = self.geometry.focal_px * self.geometry.baseline_mm
+        self._disparity_range_px = (fb / z_hi, fb / z_lo)
+
+    @property
+    def latency_frames(self) -> int:
+        """Frames between a frame's arrival and its sample: tracker window plus smoothing."""
+        return int(self.tracker.latency_frames) + self.smoothing_half_window
+
+    def initialize(self, frame: StereoFrame, points_xy: np.ndarray | None = None) -> TrackSample:
+        """Start on `frame` with raw left query points (default: 3x3 grid in the centre template)."""
+        arrived = time.perf_counter()
+        self._check_frame(frame)
+        if points_xy is None:
+            points_xy = grid_points(centre_template(frame.left.shape), 3)
+        pts = check_points(points_xy, frame.left.shape, "query points")
+        self._ref_mm = np.full((len(pts), 3), np.nan)
+        self._centre_mm = None
+        self._pending.clear()
+        self._arrivals.clear()
+        self._smoother = (
+            FixedLagSmoother(self.smoothing_half_window) if self.smoothing_half_window else None
+        )
+        t0 = time.perf_counter()
+        result = self.tracker.initialize(frame.left, pts)
+        self._pending[0] = _Pending(frame, arrived, time.perf_counter() - t0)
+        self._next_index = 1
+        sample = self._process(result, arrived)
+        if self._centre_mm is None:
+            raise ValueError("no query point could be matched in stereo on the first frame")
+        return sample
+
+    def update(self, frame: StereoFrame) -> list[TrackSample]:
+        """Feed the next frame; returns the samples that became final, oldest first."""
+        arrived = time.perf_counter()
+        self._check_frame(frame)
+        index = self._next_index
+        self._next_index += 1
+        self._pending[index] = _Pending(frame, arrived)
+        t0 = time.perf_counter()
+        results = self.tracker.update(frame.left)
+        elapsed = time.perf_counter() - t0
+        return self._emit(results, elapsed)
+
+    def flush(self) -> list[TrackSample]:
+        """Finish the stream: results the tracker still holds, then the smoother's tail."""
+        t0 = time.perf_counter()
+        results = self.tracker.flush()
+        out = self._emit(results, time.perf_counter() - t0)
+        if self._smoother is not None:
+            out.extend(self._stamp(s) for s in self._smoother.flush())
+        for index in list(self._pending):
+            log.warning("tracker gave no result for frame %d; dropping it", index)
+            self._pending.pop(index)
+        return out
+
+    def _emit(self, results: list[TrackResult], elapsed_s: float) -> list[TrackSample]:
+        out: list[TrackSample] = []
+        for result in results:
+            pending = self._pending.get(result.frame_index)
+            if pending is None:
+                log.warning("result for unknown frame %d ignored", result.frame_index)
+                continue
+            pending.temporal_s = elapsed_s / len(results)
+            sample = self._process(result, pending.arrived_s)
+            out.extend(self._smoother.push(sample) if self._smoother is not None else [sample])
+        return [self._stamp(s) for s in out] if self._smoother is not None else out
+
+    def _stamp(self, sample: TrackSample) -> TrackSample:
+        """Re-time a smoothed sample: its total latency runs until it leaves the smoother."""
+        arrived = self._arrivals.pop(sample.frame_seq, None)
+        if arrived is None:
+            return sample
+        latency = dict(sample.latency_s)
+        total = time.perf_counter() - arrived
+        latency["smoothing_s"] = max(total - latency.get("total_s", total), 0.0)
+        latency["total_s"] = total
+        return replace(sample, latency_s=latency)
+
+    def _process(self, result: TrackResult, arrived_s: float) -> TrackSample:
+        pending = self._pending.pop(result.frame_index)
+        frame = pending.frame
+        t0 = time.perf_counter()
+        left_rect = self.geometry.rectify_points(result.points_xy, "left")
+        n = len(left_rect)
+        w, h = self.geometry.image_size
+        ok = np.asarray(result.visible, dtype=bool) & _inside(left_rect, w, h)
+        right_rect = np.full((n, 2), np.nan)
+        score = np.zeros(n)
+        t1 = t2 = t0
+        if np.any(ok):
+            d_lo, d_hi = self._disparity_range_px
+            m = self.patch_margin_px
+            sel = left_rect[ok]
+            box = clip_box(
+                sel[:, 0].min() - d_hi - m, sel[:, 1].min() - m,
+                sel[:, 0].max() + m, sel[:, 1].max() + m, (w, h),
+            )  # fmt: skip
+            left_band = self._bands.rectify(frame.left, "left", box)
+            right_band = self._bands.rectify(frame.right, "right", box)
+            t1 = time.perf_counter()
+            stereo = self.matcher.match(left_band, right_band, sel - box.origin)
+            t2 = time.perf_counter()
+            right_rect[ok] = stereo.points_right_xy + box.origin
+            score[ok] = stereo.score
+            ok[ok] = np.asarray(stereo.valid, dtype=bool)
+        points_mm = self.geometry.triangulate_rectified(left_rect, right_rect)
+        disparity = left_rect[:, 0] - right_rect[:, 0]
+        d_lo, d_hi = self._disparity_range_px
+        with np.errstate(invalid="ignore"):
+            ok &= (disparity >= d_lo) & (disparity <= d_hi)
+        points_mm[~ok] = np.nan
+        position, inliers = self._fuse(points_mm, ok, score, left_rect, right_rect)
+        t3 = time.perf_counter()
+        self.last_points = PointEstimates(frame.meta.seq, left_rect, right_rect, points_mm, inliers)
+        latency = {
+            "temporal_s": pending.temporal_s,
+            "rectify_s": t1 - t0,
+            "stereo_s": t2 - t1,
+            "fuse_s": t3 - t2,
+            "total_s": t3 - arrived_s,
+        }
+        self._arrivals[frame.meta.seq] = arrived_s
+        return TrackSample(
+            frame_seq=frame.meta.seq,
+            t_s=frame.meta.t_s,
+            position_mm=(float(position[0]), float(position[1]), float(position[2])),
+            n_inliers=int(inliers.sum()),
+            n_points=n,
+            latency_s=latency,
+        )
+
+    def _fuse(
+        self,
+        points_mm: np.ndarray,
+        ok: np.ndarray,
+        score: np.ndarray,
+        left_rect: np.ndarray,
+        right_rect: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Median ensemble position from per-point displacements; sets references lazily."""
+        assert self._ref_mm is not None
+        epi = np.abs(left_rect[:, 1] - right_rect[:, 1])
+        epi = np.where(np.isfinite(epi), epi, np.inf)
+        has_ref = np.all(np.isfinite(self._ref_mm), axis=1)
+        if self._centre_mm is None:
+            first = select_inliers(points_mm, ok, score, epi, self.rules)
+            if not np.any(first):
+                return np.full(3, np.nan), first
+            self._ref_mm[first] = points_mm[first]
+            self._centre_mm = np.median(points_mm[first], axis=0)
+            return self._centre_mm.copy(), first
+        disp = points_mm - self._ref_mm
+        inliers = select_inliers(disp, ok & has_ref, score, epi, self.rules)
+        if not np.any(inliers):
+            return np.full(3, np.nan), inliers
+        shift = np.median(disp[inliers], axis=0)
+        newcomers = ok & ~has_ref & (score >= self.rules.min_score)
+        self._ref_mm[newcomers] = points_mm[newcomers] - shift
+        return self._centre_mm + shift, inliers
+
+    def _check_frame(self, frame: StereoFrame) -> None:
+        check_pair(frame.left, frame.right)
+        w, h = self.geometry.image_size
+        if frame.left.shape[1] != w or frame.left.shape[0] != h:
+            raise ValueError(
+                f"frame is {frame.left.shape[1]}x{frame.left.shape[0]} but the calibration "
+                f"is for {w}x{h}"
+            )
+
+
+def _inside(points: np.ndarray, w: int, h: int) -> np.ndarray:
+    return (
+        (points[:, 0] >= 0)
+        & (points[:, 0] <= w - 1)
+        & (points[:, 1] >= 0)
+        & (points[:, 1] <= h - 1)
+    )
