@@ -9,7 +9,9 @@ from torch import Tensor, nn
 
 def _normalise(coords: Tensor, sizes: tuple[int, ...]) -> Tensor:
     """Map pixel coordinates (align_corners convention) to grid_sample's [-1, 1]."""
-    scale = torch.tensor([2.0 / max(s - 1, 1) for s in sizes], dtype=coords.dtype, device=coords.device)
+    scale = torch.tensor(
+        [2.0 / max(s - 1, 1) for s in sizes], dtype=coords.dtype, device=coords.device
+    )
     return coords * scale - 1
 
 
@@ -60,7 +62,9 @@ def target_patches(fmaps: Tensor, xy: Tensor, radius: int) -> Tensor:
     N = xy.shape[2]
     offsets = patch_offsets(radius, xy.device).reshape(1, 1, -1, 2)
     pts = xy.reshape(B * T, N, 1, 2) + offsets
-    feats = sample_bilinear(fmaps.reshape(B * T, C, H, W), pts)  # (BT, C, N, P)
+    # A depth-1 volume (t = 0) samples exactly like the reference's 5-D call.
+    txy = torch.cat([torch.zeros_like(pts[..., :1]), pts], dim=-1)
+    feats = sample_trilinear(fmaps.reshape(B * T, C, 1, H, W), txy)  # (BT, C, N, P)
     return feats.permute(0, 2, 3, 1).reshape(B, T, N, -1, C)
 
 
@@ -71,7 +75,7 @@ def correlation_volume(targets: Tensor, support: Tensor) -> Tensor:
     (target offset, query offset), target slowest; no 1/sqrt(C) scaling.
     """
     B, T, N, P, C = targets.shape
-    corr = torch.matmul(targets, support[:, None].transpose(-1, -2))
+    corr = torch.einsum("btnpc,bnqc->btnpq", targets, support)
     return corr.reshape(B, T, N, P * P)
 
 

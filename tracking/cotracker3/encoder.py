@@ -74,9 +74,13 @@ class BasicEncoder(nn.Module):
 
 
 def l2_normalize(fmaps: Tensor, eps: float = 1e-12) -> Tensor:
-    """Normalise (..., C, H, W) features to unit L2 norm over C (eps under the square root)."""
-    sq = torch.sum(torch.square(fmaps), dim=-3, keepdim=True)
-    return fmaps / torch.sqrt(torch.clamp_min(sq, eps))
+    """Normalise (B, C, H, W) features to unit L2 norm over C (eps under the square root).
+
+    The sum runs over a channels-last view, the reference's order of operations.
+    """
+    f = fmaps.permute(0, 2, 3, 1)
+    sq = torch.sum(torch.square(f), dim=-1, keepdim=True)
+    return (f / torch.sqrt(torch.clamp_min(sq, eps))).permute(0, 3, 1, 2)
 
 
 def feature_pyramid(fmaps: Tensor, levels: int) -> list[Tensor]:

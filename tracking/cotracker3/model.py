@@ -63,6 +63,14 @@ class CoTracker3Base(nn.Module):
         self.updateformer = UpdateTransformer(INPUT_DIM, num_virtual_tracks=num_virtual_tracks)
         self.corr_mlp = CorrMlp((2 * corr_radius + 1) ** 4, 384, 256)
         self.register_buffer("time_emb", sincos_time_embedding(INPUT_DIM, window_len))
+        # Frames per encoder call. The encoder treats frames independently and gives bit-identical
+        # features for any batch size; one frame at a time stays in CPU cache and runs faster.
+        self.encoder_batch: int | None = 1
+
+    def set_fast(self, fast: bool = True) -> None:
+        """Select the optimised path (fused attention) or the exact one (the reference's order
+        of operations); they differ only by float32 rounding."""
+        self.set_fused_attention(fast)
 
     def set_fused_attention(self, fused: bool) -> None:
         """Switch every attention layer between the exact and the fused kernel."""
@@ -80,7 +88,11 @@ class CoTracker3Base(nn.Module):
     def encode(self, frames: Tensor) -> Tensor:
         """(B, T, 3, H, W) frames in [-1, 1] -> L2-normalised features (B, T, 128, H/4, W/4)."""
         B, T, C, H, W = frames.shape
-        fmaps = self.fnet(frames.reshape(B * T, C, H, W))
+        flat = frames.reshape(B * T, C, H, W)
+        if self.encoder_batch is None or self.encoder_batch >= B * T:
+            fmaps = self.fnet(flat)
+        else:
+            fmaps = torch.cat([self.fnet(c) for c in flat.split(self.encoder_batch)])
         return l2_normalize(fmaps).reshape(B, T, *fmaps.shape[1:])
 
     def pyramid(self, fmaps: Tensor) -> list[Tensor]:
@@ -141,7 +153,9 @@ class CoTracker3Base(nn.Module):
             tokens = tokens.permute(0, 2, 1, 3) + time_emb[:, None]
             delta = self.updateformer(tokens)
             if trace is not None:
-                trace.append({"corr_in": volumes, "corr_out": corr, "tokens": tokens, "delta": delta})
+                trace.append(
+                    {"corr_in": volumes, "corr_out": corr, "tokens": tokens, "delta": delta}
+                )
             delta = delta.permute(0, 2, 1, 3)
             coords = coords + delta[..., :2]
             vis = vis + delta[..., 2]

@@ -33,7 +33,7 @@ class CoTracker3Offline(CoTracker3Base):
         frames = queries[..., 0].long()
         xy = queries[..., 1:3] / self.stride
         support = self.support_pyramid(pyramid, frames, xy)
-        coords = xy[:, None].expand(B, T, N, 2).float()
-        zeros = torch.zeros(B, T, N, device=video.device)
+        coords = xy[:, None].expand(B, T, N, 2)
+        zeros = xy.new_zeros(B, T, N)
         coords, vis, conf = self.refine(pyramid, support, coords, zeros, zeros, iters, trace)
         return coords * float(self.stride), torch.sigmoid(vis), torch.sigmoid(conf)

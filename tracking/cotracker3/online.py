@@ -44,12 +44,12 @@ class CoTracker3Online(CoTracker3Base):
 
     Call :meth:`init_video_online_processing`, then ``forward`` with frames
     ``[ind, ind + 16)`` each time 8 new frames have arrived (``ind`` = ``state.ind``).
-    With ``cache_features`` the encoder features of frames the previous window already
-    encoded are reused (only when the frame is bit-identical); outputs change at float32
-    rounding level only.
+    With ``cache_features`` (default) the encoder features of frames the previous window
+    already encoded are reused when the frame is bit-identical; since the encoder treats
+    frames independently the outputs are unchanged, bit for bit.
     """
 
-    def __init__(self, window_len: int = 16, cache_features: bool = False, **kwargs: int) -> None:
+    def __init__(self, window_len: int = 16, cache_features: bool = True, **kwargs: int) -> None:
         super().__init__(window_len=window_len, **kwargs)
         self.step = window_len // 2
         self.cache_features = cache_features
@@ -92,9 +92,8 @@ class CoTracker3Online(CoTracker3Base):
         N = queries.shape[1]
         if T > S:
             raise ValueError(f"online chunk has {T} frames, at most {S} allowed")
-        if st.coords is not None and T <= step:
+        if st.coords is not None and video.shape[1] <= step:
             raise ValueError(f"after the first window a chunk needs more than {step} frames")
-        device = video.device
 
         pyramid = self.pyramid(self._encode_window(2 * (video / 255.0) - 1.0, T))
         frames = queries[..., 0].long()
@@ -111,13 +110,13 @@ class CoTracker3Online(CoTracker3Base):
         active = (frames < st.ind + S)[:, :, None, None]
         window_support = [s * active for s in st.support]
 
-        coords = xy[:, None].expand(B, S, N, 2).float()
-        vis = torch.zeros(B, S, N, device=device)
-        conf = torch.zeros(B, S, N, device=device)
+        coords = xy[:, None].expand(B, S, N, 2)
+        vis = xy.new_zeros(B, S, N)
+        conf = xy.new_zeros(B, S, N)
         if st.coords is None or st.vis is None or st.conf is None:
-            hist_coords = torch.zeros(B, T, N, 2, device=device)
-            hist_vis = torch.zeros(B, T, N, device=device)
-            hist_conf = torch.zeros(B, T, N, device=device)
+            hist_coords = xy.new_zeros(B, T, N, 2)
+            hist_vis = xy.new_zeros(B, T, N)
+            hist_conf = xy.new_zeros(B, T, N)
         else:
             grow = min(step, T - step)
             hist_coords = torch.cat([st.coords, st.coords.new_zeros(B, grow, N, 2)], dim=1)
