@@ -1,0 +1,85 @@
+"""The paper's metric on synthetic tracks with known errors, delays and camera-frame rotations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lab.evaluation.batch import evaluate_runs
+from lab.evaluation.metrics import estimate_latency_s, evaluate_run
+from lab.evaluation.run import RunData, RunMeta
+from protocol.calibration import CameraToRobot
+from protocol.pose import rotvec_to_matrix
+
+R = rotvec_to_matrix(np.array([2.8, 0.3, -0.5]))
+CAL = CameraToRobot(kind="rigid", T_robot_cam=np.column_stack([R, [400.0, 0.0, 420.0]]))
+
+
+def _path(t: np.ndarray) -> np.ndarray:
+    return np.column_stack(
+        [10 * np.sin(2 * t), 8 * np.cos(3 * t) - 8, 12 * np.sin(1.3 * t)]
+    ) + np.array([400.0, 0.0, 300.0])
+
+
+def _run(
+    stage: str = "xyz", delay_s: float = 0.0, offset_robot_mm=(0, 0, 0), complete=True
+) -> RunData:
+    t_truth = np.arange(0, 10, 1 / 250)
+    t_track = np.arange(0.5, 9.5, 1 / 30)
+    robot_pos = _path(t_truth)
+    seen = _path(t_track - delay_s)  # the scene each frame shows
+    seen[1:] += np.asarray(offset_robot_mm, float)  # an error that starts after the first frame
+    cam = (seen - CAL.matrix[:, 3]) @ R  # robot -> camera frame (R orthonormal)
+    meta = RunMeta("r", "tissue", stage, 30.0, "r0", 9, "classical", complete=complete)  # type: ignore[arg-type]
+    return RunData(meta, t_track, cam, np.ones(len(t_track), bool), t_truth, robot_pos)
+
+
+def test_exact_track_has_zero_error() -> None:
+    metrics, paths = evaluate_run(_run(), CAL)
+    assert metrics.mean_error_mm < 1e-3 and metrics.within_1mm == 1.0
+    assert np.allclose(paths.tracked_mm[0], 0) and np.allclose(paths.truth_mm[0], 0)
+
+
+def test_constant_offset_after_first_sample() -> None:
+    metrics, _ = evaluate_run(_run(offset_robot_mm=(0, 0, 1.0)), CAL)
+    n = metrics.n_valid
+    assert metrics.mean_error_mm == pytest.approx((n - 1) / n, rel=1e-3)
+    assert metrics.error_z_mm == pytest.approx((n - 1) / n, rel=1e-3)
+    assert metrics.error_x_mm < 1e-3 and metrics.p95_error_mm == pytest.approx(1.0, rel=1e-3)
+    assert metrics.within_2mm == 1.0
+
+
+def test_only_moved_axes_count() -> None:
+    xy, _ = evaluate_run(_run("xy", offset_robot_mm=(0, 0, 3.0)), CAL)
+    z, _ = evaluate_run(_run("z", offset_robot_mm=(0, 0, 3.0)), CAL)
+    both, _ = evaluate_run(_run("xyz", offset_robot_mm=(3.0, 4.0, 0)), CAL)
+    assert xy.mean_error_mm < 1e-3
+    assert z.mean_error_mm == pytest.approx(3.0, rel=0.01)
+    assert both.mean_error_mm == pytest.approx(5.0, rel=0.01) and both.within_4mm < 0.01
+
+
+def test_known_delay_is_compensated_and_estimated() -> None:
+    run = _run(delay_s=0.1)
+    raw, _ = evaluate_run(run, CAL)
+    fixed, _ = evaluate_run(run, CAL, video_latency_s=0.1)
+    assert raw.mean_error_mm > 1.0 and fixed.mean_error_mm < 1e-2
+    assert estimate_latency_s(run, CAL) == pytest.approx(0.1, abs=0.003)
+
+
+def test_invalid_and_out_of_span_frames_are_dropped() -> None:
+    run = _run()
+    run.track_valid[5:10] = False
+    run.track_position_cam_mm[12] = np.nan
+    late = RunData(run.meta, run.track_t_s + 2.0, run.track_position_cam_mm, run.track_valid,
+                   run.truth_t_s, run.truth_position_mm)  # fmt: skip
+    m, _ = evaluate_run(late, CAL)
+    assert m.n_frames == len(run.track_t_s)
+    assert m.n_valid == int(np.sum(run.track_t_s + 2.0 <= 10 - 1 / 250)) - 6
+
+
+def test_incomplete_runs_are_skipped_unless_included() -> None:
+    runs = [_run(), _run(complete=False)]
+    results, skipped = evaluate_runs(runs, CAL)
+    assert len(results) == 1 and skipped == ["r (incomplete)"]
+    results, skipped = evaluate_runs(runs, CAL, include_incomplete=True)
+    assert len(results) == 2 and not skipped
