@@ -1,0 +1,147 @@
+"""The mock UR arm model, the RTDE type table and the pose ring, without any sockets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocks.ur import rtde_wire as wire
+from mocks.ur.history import ActualPoseHistory, PoseRing
+from mocks.ur.motion import ArmLimits, CartesianArm
+from mocks.ur.script import DONE, MOVEL, READY, SERVOL, STOPL, ControlScript
+
+DT = 0.002
+
+
+def _arm() -> CartesianArm:
+    return CartesianArm(np.array([0.4, 0.0, 0.3]), np.eye(3), ArmLimits())
+
+
+def _run(arm: CartesianArm, seconds: float) -> list[np.ndarray]:
+    out = []
+    for _ in range(round(seconds / DT)):
+        arm.step(DT)
+        out.append(arm.p.copy())
+    return out
+
+
+def test_movel_trapezoid_reaches_target_at_the_profile_time() -> None:
+    arm = _arm()
+    arm.move_linear([0.5, 0.0, 0.3, 0, 0, 0], speed_m_s=0.1, accel_m_s2=1.0)
+    # 0.1 m at 0.1 m/s with 0.1 s ramps: 1.1 s
+    path = _run(arm, 1.0)
+    assert arm.moving
+    assert path[-1][0] < 0.5
+    speeds = np.linalg.norm(np.diff(path, axis=0), axis=1) / DT
+    assert speeds.max() <= 0.1 + 1e-9
+    _run(arm, 0.12)
+    assert not arm.moving
+    assert arm.p == pytest.approx([0.5, 0.0, 0.3])
+
+
+def test_servo_tracks_a_ramp_with_a_small_lag() -> None:
+    arm = _arm()
+    v = 0.05  # 50 mm/s along y
+    lags = []
+    for k in range(1, 501):
+        target_y = v * k * DT
+        arm.servo([0.4, target_y, 0.3, 0, 0, 0], DT, 0.05, 600)
+        arm.step(DT)
+        lags.append(target_y - arm.p[1])
+    steady = np.abs(lags[250:])
+    assert steady.max() < 0.2e-3  # below 0.2 mm once the feed-forward has settled
+    assert max(lags) > 0.0  # but it does lag at the start
+
+
+def test_stop_brakes_within_the_deceleration_distance() -> None:
+    arm = _arm()
+    arm.speed([0.2, 0, 0, 0, 0, 0], accel_m_s2=8.0, time_s=0.0)
+    _run(arm, 0.2)
+    assert np.linalg.norm(arm.v) == pytest.approx(0.2)
+    x0 = arm.p[0]
+    arm.stop(2.0)
+    _run(arm, 0.3)
+    assert not arm.moving
+    # v^2 / 2a = 10 mm
+    assert arm.p[0] - x0 == pytest.approx(0.01, abs=0.5e-3)
+
+
+def test_script_handshake_for_a_blocking_movel() -> None:
+    arm = _arm()
+    script = ControlScript(arm)
+    script.start()
+    assert script.outputs["output_int_register_0"] == READY
+    regs = {
+        f"input_double_register_{k}": v for k, v in enumerate([0.45, 0, 0.3, 0, 0, 0, 0.25, 1.2])
+    }
+    script.write_inputs({"input_int_register_0": MOVEL, "input_int_register_1": 0, **regs})
+    script.cycle()
+    assert script.outputs["output_int_register_0"] == READY  # busy: not done yet
+    for _ in range(1000):
+        arm.step(DT)
+        script.cycle()
+        if script.outputs["output_int_register_0"] == DONE:
+            break
+    assert script.outputs["output_int_register_0"] == DONE
+    assert arm.p[0] == pytest.approx(0.45)
+    script.write_inputs({"input_int_register_0": 0})
+    script.cycle()
+    assert script.outputs["output_int_register_0"] == READY
+
+
+def test_script_servo_and_stop_commands() -> None:
+    arm = _arm()
+    script = ControlScript(arm)
+    script.start()
+    servo = {f"input_double_register_{k}": v for k, v in enumerate([0.41, 0, 0.3, 0, 0, 0])}
+    servo.update({"input_double_register_8": DT, "input_double_register_9": 0.05})
+    servo["input_double_register_10"] = 600.0
+    script.write_inputs({"input_int_register_0": SERVOL, **servo})
+    for _ in range(200):
+        script.cycle()
+        arm.step(DT)
+    assert script.outputs["output_int_register_0"] == READY  # realtime: never "done"
+    assert arm.p[0] == pytest.approx(0.41, abs=1e-4)
+    script.write_inputs(
+        {"input_int_register_0": STOPL, "input_double_register_0": 2.0, "input_int_register_1": 0}
+    )
+    for _ in range(50):
+        script.cycle()
+        arm.step(DT)
+    assert arm.mode == "idle"
+    assert script.outputs["output_int_register_0"] == DONE
+
+
+def test_wire_types_and_round_trip() -> None:
+    assert wire.output_type("actual_TCP_pose") == "VECTOR6D"
+    assert wire.output_type("output_int_register_12") == "INT32"
+    assert wire.output_type("no_such_variable") is None
+    assert wire.input_type("input_double_register_5") == "DOUBLE"
+    assert wire.input_type("actual_TCP_pose") is None
+    names = ["timestamp", "actual_TCP_pose", "runtime_state", "joint_mode"]
+    types = [wire.output_type(n) or "" for n in names]
+    layout = wire.recipe_struct(types)
+    values = {"timestamp": 1.5, "actual_TCP_pose": [0.1, 0.2, 0.3, 0.0, 3.1, 0.0]}
+    data = wire.pack_values(layout, names, types, values)
+    assert len(data) == 8 + 48 + 4 + 24
+    back = wire.unpack_values(layout, names, types, data)
+    assert back["timestamp"] == 1.5
+    assert back["actual_TCP_pose"] == [0.1, 0.2, 0.3, 0.0, 3.1, 0.0]
+    assert back["runtime_state"] == 0 and back["joint_mode"] == [0] * 6
+    assert wire.packet(wire.DATA_PACKAGE, b"ab")[:3] == b"\x00\x05U"
+
+
+def test_pose_ring_interpolates_and_wraps() -> None:
+    ring = PoseRing.create(capacity=50)
+    try:
+        for k in range(120):
+            ring.append(float(k), np.array([k * 1.0, 0.0, 0.0]), np.array([1.0, 0, 0, 0]))
+        reader = PoseRing.attach(ring.name)
+        history = ActualPoseHistory(reader)
+        rows = history.samples()
+        assert len(rows) == 49 and rows[0, 0] == 71.0 and rows[-1, 0] == 119.0
+        assert history.actual_pose_at(100.25).position_mm[0] == pytest.approx(100.25)
+        assert history.actual_pose_at(5.0).position_mm[0] == 71.0  # clamped to the oldest
+        reader.close()
+    finally:
+        ring.close()
