@@ -25,7 +25,10 @@ from protocol.errors import ConfigError
 from protocol.io import atomic_write_text
 from protocol.pose import Pose
 from protocol.records import RobotSample, StereoFrame, TrackSample
+from tracking.backends import BackendUnavailableError, make_point_tracker, make_stereo_matcher
 from tracking.geometry import StereoGeometry
+from tracking.queries import centre_template, grid_points
+from tracking.tracker3d import Tracker3D
 
 log = logging.getLogger(__name__)
 
@@ -85,7 +88,11 @@ class ReplayRobotFeedback:
 
 
 class FrameTracker(Protocol):
-    """What re-tracking needs from a 3D tracker: stereo frames in, track samples out."""
+    """What re-tracking needs from a 3D tracker (tracking.tracker3d.Tracker3D satisfies it)."""
+
+    def initialize(
+        self, frame: StereoFrame, points_xy: np.ndarray | None = None
+    ) -> TrackSample: ...
 
     def update(self, frame: StereoFrame) -> list[TrackSample]: ...
 
@@ -96,14 +103,20 @@ TrackerFactory = Callable[[str, StereoGeometry | None], FrameTracker]
 
 
 def build_tracker(backend: str, geometry: StereoGeometry | None) -> FrameTracker:
-    """The project's 3D tracker for `backend` on the run's calibration."""
-    try:
-        from tracking.tracker3d import build_tracker3d  # type: ignore[import-not-found]
-    except ImportError as err:
-        raise ConfigError(f"--backend {backend}: the 3D tracker is not available ({err})") from err
+    """The project's 3D tracker with `backend`'s point tracker and stereo matcher."""
     if geometry is None:
         raise ConfigError("the run has no stereo calibration in its manifest; cannot track in 3D")
-    return build_tracker3d(backend, geometry)  # type: ignore[no-any-return]
+    try:
+        return Tracker3D(geometry, make_point_tracker(backend), make_stereo_matcher(backend))
+    except (ValueError, BackendUnavailableError) as err:
+        raise ConfigError(f"--backend {backend}: {err}") from err
+
+
+def query_points(reader: RunReader, image_shape: tuple[int, ...]) -> np.ndarray:
+    """The run's query points: the configured grid in the centre template (3x3 in 100 px)."""
+    tracking = (reader.manifest.config or {}).get("tracking", {})
+    template = centre_template(image_shape, int(tracking.get("template_px", 100)))
+    return grid_points(template, int(tracking.get("grid_size", 3)))
 
 
 def run_geometry(reader: RunReader) -> StereoGeometry | None:
@@ -134,7 +147,10 @@ def retrack(
                     frame = camera.read()
                 except StreamEndedError:
                     break
-                new = tracker.update(frame)
+                if camera.stats().pairs == 1:
+                    new = [tracker.initialize(frame, query_points(reader, frame.left.shape))]
+                else:
+                    new = tracker.update(frame)
                 new_lines = "".join(fmt.track_line(s) + "\n" for s in new)
                 f.write(new_lines)
                 samples += new

@@ -72,6 +72,9 @@ def blob_centroid(image: np.ndarray) -> np.ndarray:
 class BlobTracker3D:
     """A stand-in 3D tracker: blob centroids per eye, disparity to depth (camera mm)."""
 
+    def initialize(self, frame: StereoFrame, points_xy: np.ndarray | None = None) -> TrackSample:
+        return self.update(frame)[0]
+
     def update(self, frame: StereoFrame) -> list[TrackSample]:
         left, right = blob_centroid(frame.left), blob_centroid(frame.right)
         disparity = left[0] - right[0]

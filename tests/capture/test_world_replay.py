@@ -1,0 +1,79 @@
+"""End to end on the simulated world: mock cameras render the phantom as the robot moves, the
+recording is re-tracked by the project's Tracker3D (classical backend) through `stereotap replay`,
+and the replayed 3D track equals the one tracked live."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from drivers.cameras import iter_frames
+from lab.cli import app
+from lab.recording import Recorder, RunReader
+from lab.recording.format import parse_track
+from lab.recording.reader import read_jsonl
+from lab.recording.replay import build_tracker, query_points, run_geometry
+from mocks.cameras import CameraFaults, MockStereoCamera
+from mocks.world.config import WorldConfig
+from mocks.world.world import StereoWorld
+from protocol.pose import Pose
+from protocol.rig import RigConfig
+from protocol.trajectory import TrajectorySpec, generate_trajectory
+
+pytestmark = pytest.mark.slow
+
+
+class HomeOrientedSource:
+    def __init__(self, world: StereoWorld, t0_s: float) -> None:
+        centre = world.home_pose.position_mm
+        spec = TrajectorySpec(
+            stage="xyz", speed_mm_s=20.0, duration_s=2.0, box_mm=(8, 8, 8), centre_mm=centre, seed=1
+        )
+        self.trajectory = generate_trajectory(spec)
+        self.quat = world.home_pose.quat_wxyz
+        self.t0_s = t0_s
+
+    def actual_pose_at(self, t_s: float) -> Pose:
+        return Pose.from_position(self.trajectory.position_at(t_s - self.t0_s), self.quat)
+
+
+def key(samples):
+    return [(s.frame_seq, s.t_s, s.position_mm, s.n_inliers, s.n_points) for s in samples]
+
+
+def test_world_recording_replays_to_identical_tracks(tmp_path):
+    world = StereoWorld(WorldConfig(blur=False))
+    source = HomeOrientedSource(world, t0_s=50.0)
+    cam = MockStereoCamera(
+        world, source, fps=30, simulated=True, t0_s=50.0, faults=CameraFaults(latency_s=0.04)
+    )
+    run = tmp_path / "run"
+    with Recorder(run, fps=30, config=RigConfig(), calibration=world.calibration) as rec:
+        reader = RunReader(run)
+        tracker = build_tracker("classical", run_geometry(reader))
+        for k, frame in enumerate(iter_frames(cam, count=12)):
+            rec.write_frame(frame)
+            if k == 0:
+                samples = [tracker.initialize(frame, query_points(reader, frame.left.shape))]
+            else:
+                samples = tracker.update(frame)
+            for s in samples:
+                rec.write_track(s)
+        for s in tracker.flush():
+            rec.write_track(s)
+    live = RunReader(run).tracks()
+    assert len(live) == 12 and all(s.valid for s in live)
+    # the tracked motion follows the robot (camera frame, relative to the start)
+    moved = np.linalg.norm(np.subtract(live[-1].position_mm, live[0].position_mm))
+    truth = np.linalg.norm(
+        source.trajectory.position_at(11 / 30) - source.trajectory.position_at(0)
+    )
+    assert moved == pytest.approx(truth, abs=1.0)
+
+    result = CliRunner().invoke(
+        app, ["replay", str(run), "--backend", "classical", "--out", str(tmp_path / "out")]
+    )
+    assert result.exit_code == 0, result.output
+    replayed = read_jsonl(tmp_path / "out" / "tracks.jsonl", parse_track)
+    assert key(replayed) == key(live)
