@@ -94,7 +94,7 @@ def calibrate_stereo_with_robot(
     """Capture `count` tilted board views around the current pose, return to it, and calibrate."""
     if speed_mm_s > safety.max_speed_mm_s:
         raise ConfigError(f"speed {speed_mm_s} mm/s exceeds safety.max_speed_mm_s")
-    start = robot.current_pose()
+    start = robot.current_pose().pose
     poses = tilted_poses(start, count, safety, seed=seed)
     views, size = capture_views(
         robot, camera, poses, board,

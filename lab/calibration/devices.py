@@ -9,18 +9,18 @@ from typing import Protocol, runtime_checkable
 
 from drivers.cameras.interface import StereoCamera
 from protocol.pose import Pose
-from protocol.records import StereoFrame
+from protocol.records import RobotSample, StereoFrame
 
 log = logging.getLogger(__name__)
 
 
 @runtime_checkable
 class MovingRobot(Protocol):
-    """A robot that moves to a pose (blocking, through its safety guard) and reports where it is."""
+    """The part of drivers.robot.Robot the routines use: blocking guarded moves and feedback."""
 
     def move_to(self, pose: Pose, speed_mm_s: float) -> None: ...
 
-    def current_pose(self) -> Pose: ...
+    def current_pose(self) -> RobotSample: ...
 
 
 def fresh_frame(

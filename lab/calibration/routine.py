@@ -253,14 +253,14 @@ def run_camera_to_robot(
     sleep: Callable[[float], None] = time.sleep,
 ) -> CameraToRobotResult:
     """The routine of `calibrate_camera_to_robot`, returning both fits and every observation."""
-    start = robot.current_pose()
+    start = robot.current_pose().pose
     poses = [start.with_position(p) for p in pose_set.positions_mm]
     _check_targets(poses, speed_mm_s, safety)
     observations = []
     for i, pose in enumerate(poses):
         robot.move_to(pose, speed_mm_s)
         frame = settle_and_grab(camera, settle_s, sleep)
-        reported = robot.current_pose()
+        reported = robot.current_pose().pose
         centre, n, reason = observe_frame(geometry, frame.left, frame.right, board)
         observations.append(PoseObservation(i, pose, reported, centre, n, reason))
         if reason:

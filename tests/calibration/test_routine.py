@@ -15,7 +15,7 @@ from protocol.calibration import CameraToRobot
 from protocol.errors import ConfigError
 from protocol.pose import Pose, rotvec_to_matrix
 from protocol.poses import PoseSetSpec, make_pose_set
-from protocol.records import FrameMeta, StereoFrame
+from protocol.records import FrameMeta, RobotSample, StereoFrame
 from protocol.rig import SafetyLimits
 from tracking.geometry import StereoGeometry
 
@@ -37,8 +37,11 @@ class BoardRobot:
         self.moves.append(pose)
         self.pose = pose
 
-    def current_pose(self) -> Pose:
-        return self.pose.with_position(self.pose.position + self.rng.normal(0, 0.01, 3))
+    def current_pose(self) -> RobotSample:
+        t = time.monotonic()
+        return RobotSample(
+            t, t, self.pose.with_position(self.pose.position + self.rng.normal(0, 0.01, 3))
+        )
 
 
 class BoardCamera:
