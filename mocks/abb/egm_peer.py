@@ -101,7 +101,9 @@ class EgmPeer:
         self.dropped = 0
         self.received = 0
         self.converged = False
-        motion.add_listener(self._on_tick)
+        self._due = False
+        motion.add_listener(self._before_step, before_step=True)
+        motion.add_listener(self._after_step)
 
     @property
     def address(self) -> tuple[str, int]:
@@ -127,21 +129,30 @@ class EgmPeer:
         self._sender.close()
         self._sock.close()
 
-    def _on_tick(self, now: float) -> None:
+    def _before_step(self, now: float) -> None:
+        """Read the newest sensor reference, so this cycle's servo step uses it."""
         with self._lock:
             session = self.session
+            self._due = False
             if session is None:
                 return
             self._cycle += 1
             if self._cycle % max(1, session.sample_rate_ms // 4):
                 return
+            self._due = True
         self._take_newest_sensor(session)
         if now - self._last_sensor_t > session.comm_timeout_s and self.on_comm_timeout:
             log.warning("EGM: no data from the UdpUc device for %.2f s", session.comm_timeout_s)
             self.end()
+            self._due = False
             self.on_comm_timeout()
-            return
-        self._send_robot(session, now)
+
+    def _after_step(self, now: float) -> None:
+        """Send the state the step produced."""
+        with self._lock:
+            session = self.session if self._due else None
+        if session is not None:
+            self._send_robot(session, now)
 
     def _take_newest_sensor(self, session: EgmSession) -> None:
         newest = None

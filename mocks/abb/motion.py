@@ -1,6 +1,6 @@
 """The mock controller's motion system: joint state advanced every servo cycle, with a pose history.
 
-One thread ticks on an absolute-deadline schedule (4 ms by default). Each tick advances the active
+One thread ticks on an absolute-deadline schedule (4 ms by default). Each tick reads the newest sensor data (pre-step listeners), advances the active
 motion (MoveL, MoveAbsJ or EGM guidance), records the TCP pose against time.monotonic(), and calls
 the tick listeners (the EGM peer). RAPID-side calls block until their motion finishes or is halted.
 """
@@ -64,15 +64,16 @@ class MotionSystem:
             maxlen=int(history_s / period_s)
         )
         self._listeners: list[Callable[[float], None]] = []
+        self._pre_listeners: list[Callable[[float], None]] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.tick_count = 0
         self._record(time.monotonic())
 
     # --- lifecycle ---------------------------------------------------------------------------
-    def add_listener(self, fn: Callable[[float], None]) -> None:
-        """Call `fn(t_s)` after every servo tick (t_s on time.monotonic())."""
-        self._listeners.append(fn)
+    def add_listener(self, fn: Callable[[float], None], before_step: bool = False) -> None:
+        """Call `fn(t_s)` every servo tick (t_s on time.monotonic()), before or after the step."""
+        (self._pre_listeners if before_step else self._listeners).append(fn)
 
     def start(self) -> None:
         """Start the servo thread."""
@@ -98,6 +99,8 @@ class MotionSystem:
                 next_t = time.monotonic()  # far behind (machine stalled): resynchronise
             now = time.monotonic()
             try:
+                for fn in self._pre_listeners:
+                    fn(now)
                 self._tick(now)
                 for fn in self._listeners:
                     fn(now)

@@ -20,6 +20,12 @@ def free_udp_port() -> int:
 
 
 @pytest.fixture
+def free_port():
+    """A factory for free loopback ports."""
+    return free_udp_port
+
+
+@pytest.fixture
 def egm_port() -> int:
     return free_udp_port()
 

@@ -1,0 +1,196 @@
+"""The project's ABB driver against the mock: positioning, streaming, faults, bad input."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from drivers.abb import AbbRobot
+from drivers.abb.driver import PREROLL_S
+from drivers.robot import ConnectionFailed, Robot, RobotNotReady
+from drivers.safety import SafetyViolation
+from mocks.abb import MockIrc5
+from mocks.abb import kinematics as kin
+from protocol.pose import Pose
+from protocol.rig import Credentials, RobotConfig, SafetyLimits
+from protocol.trajectory import TrajectorySpec, generate_trajectory
+
+pytestmark = pytest.mark.network
+DOWN = (0.0, 0.0, 1.0, 0.0)
+HOME = Pose((400.0, 0.0, 300.0), DOWN)
+
+
+def _config(ctl: MockIrc5, egm_port: int, **kw) -> RobotConfig:
+    return RobotConfig(host="127.0.0.1", rws_port=ctl.rws_port, egm_port=egm_port, **kw)
+
+
+@pytest.fixture
+def robot(ctl, egm_port):
+    r = AbbRobot(_config(ctl, egm_port), SafetyLimits())
+    r.connect()
+    yield r
+    r.close()
+
+
+def _trajectory(duration_s: float, speed_mm_s: float = 80.0, seed: int = 0):
+    spec = TrajectorySpec(stage="xyz", speed_mm_s=speed_mm_s, duration_s=duration_s, centre_mm=HOME.position_mm, seed=seed)
+    return generate_trajectory(spec)
+
+
+def _predicted_positions(log, traj, q_start_rad, profile) -> np.ndarray:
+    """Replay the logged setpoints through the mock's servo law: feedback i+1 answers command i."""
+    servo = kin.EgmServo(profile)
+    q = np.asarray(q_start_rad, dtype=float)
+    q_ref = q.copy()
+    v = np.gradient(traj.position_mm, traj.t_s, axis=0)
+    out = []
+    for t_host, p in zip(log.command_t_s, log.command_mm, strict=True):
+        t = t_host - log.t_start_s
+        vel = np.array([np.interp(t, traj.t_s, v[:, k]) for k in range(3)]) if 0 <= t < traj.duration_s else np.zeros(3)
+        q_ref = kin.inverse(HOME.with_position(np.asarray(p)).matrix(), q_ref)
+        qdot_ref = kin.joint_speed_for(q, np.concatenate([vel, np.zeros(3)]))
+        q = servo.step(q, q_ref, qdot_ref, 0.004)
+        out.append(kin.forward(q)[:3, 3])
+    return np.array(out)
+
+
+def test_driver_satisfies_robot_protocol(robot):
+    assert isinstance(robot, Robot)
+    state = robot.state()
+    assert state.motors_on and state.auto_mode and state.program_running
+
+
+def test_move_to_positions_the_arm(ctl, robot):
+    target = Pose((430.0, 25.0, 320.0), DOWN)
+    robot.move_to(target, 100.0)
+    np.testing.assert_allclose(robot.current_pose().pose.position, target.position, atol=0.01)
+    np.testing.assert_allclose(ctl.actual_pose_at(time.monotonic()).position, target.position, atol=0.01)
+
+
+def test_follow_matches_the_mock_dynamics(ctl, robot):
+    robot.move_to(HOME, 100.0)
+    q_start = ctl.motion.joints_rad
+    traj = _trajectory(3.0)
+    log = robot.follow(traj)
+    assert not log.aborted, log.abort_reason
+    assert 200 < log.feedback_rate_hz() < 260
+    t, p = log.positions_mm()
+    predicted = _predicted_positions(log, traj, q_start, ctl.profile)
+    # feedback sample i+1 is the robot's answer to command i (one 4 ms cycle later)
+    err = np.linalg.norm(p[1 : len(predicted) + 1] - predicted[: len(p) - 1], axis=1)
+    assert np.median(err) < 0.1, np.median(err)
+    moving = t >= log.t_start_s
+    ref = traj.position_at(t[moving] - log.t_start_s)
+    assert np.mean(np.linalg.norm(p[moving] - ref, axis=1)) < 2.0  # it does follow the path
+    assert not ctl.motion.busy and ctl.egm_peer.session is None  # session ended, robot holds
+
+
+@pytest.mark.slow
+def test_follow_30_s_at_80_mm_s(ctl, robot):
+    robot.move_to(HOME, 100.0)
+    traj = _trajectory(30.0, seed=3)
+    t0 = time.monotonic()
+    log = robot.follow(traj)
+    assert not log.aborted, log.abort_reason
+    assert time.monotonic() - t0 == pytest.approx(30.0 + PREROLL_S, abs=1.5)
+    assert 230 < log.feedback_rate_hz() < 255
+    t, p = log.positions_mm()
+    moving = t >= log.t_start_s
+    err = np.linalg.norm(p[moving] - traj.position_at(t[moving] - log.t_start_s), axis=1)
+    assert np.mean(err) < 1.5 and np.percentile(err, 99) < 3.0
+    actual = np.array([ctl.actual_pose_at(x).position for x in t[moving][::50]])
+    assert np.max(np.linalg.norm(actual - p[moving][::50], axis=1)) < 1.0
+
+
+def test_follow_with_loss_and_jitter_completes_and_reports_loss(ctl, robot):
+    robot.move_to(HOME, 100.0)
+    ctl.faults.egm_loss, ctl.faults.egm_jitter_s = 0.05, 0.002
+    log = robot.follow(_trajectory(2.0))
+    assert not log.aborted, log.abort_reason
+    assert 0.02 < log.loss_fraction < 0.10
+    assert abs(log.lost - ctl.egm_peer.dropped) <= 0.3 * ctl.egm_peer.dropped + 3
+
+
+def test_lost_feedback_aborts_and_stops_the_robot(ctl, robot):
+    robot.move_to(HOME, 100.0)
+    threading.Timer(PREROLL_S + 0.5, lambda: setattr(ctl.faults, "egm_silent", True)).start()
+    log = robot.follow(_trajectory(3.0))
+    assert log.aborted and "EGM feedback lost" in log.abort_reason
+    assert ctl.exec_state == "stopped" and not ctl.motion.busy
+    held = ctl.motion.joints_rad
+    time.sleep(0.1)
+    np.testing.assert_allclose(ctl.motion.joints_rad, held)
+    assert any(e.kind == "abort" for e in log.events)
+
+
+def test_target_outside_workspace_is_refused_before_motion(ctl, robot):
+    ack = ctl.variables["st_ack"]
+    before = ctl.motion.joints_rad
+    with pytest.raises(SafetyViolation, match="outside the workspace"):
+        robot.move_to(Pose((400.0, 0.0, 100.0), DOWN), 50.0)
+    with pytest.raises(SafetyViolation, match="speed"):
+        robot.move_to(HOME, 1000.0)
+    far = _trajectory(1.0).shifted(np.array([0.0, 0.0, 190.0]))
+    with pytest.raises(SafetyViolation):
+        robot.follow(far)
+    assert ctl.variables["st_ack"] == ack and ctl.variables["st_cmd"] == "0"
+    np.testing.assert_allclose(ctl.motion.joints_rad, before)
+
+
+def test_trajectory_not_starting_at_the_robot_is_refused(ctl, robot):
+    robot.move_to(Pose((420.0, 0.0, 300.0), DOWN), 100.0)
+    with pytest.raises(SafetyViolation, match="move to its start"):
+        robot.follow(_trajectory(1.0))
+
+
+def test_wrong_credentials(ctl, egm_port, monkeypatch):
+    monkeypatch.setenv("STEREOTAP_TEST_RWS_PASSWORD", "nope")
+    cfg = _config(ctl, egm_port, credentials=Credentials(password_env="STEREOTAP_TEST_RWS_PASSWORD"))
+    with pytest.raises(ConnectionFailed, match="rejected the login") as info:
+        AbbRobot(cfg, SafetyLimits()).connect()
+    assert "nope" not in str(info.value)
+
+
+def test_unreachable_host(egm_port, free_port):
+    cfg = RobotConfig(host="127.0.0.1", rws_port=free_port(), egm_port=egm_port, connect_timeout_s=1.0)
+    with pytest.raises(ConnectionFailed, match="cannot reach"):
+        AbbRobot(cfg, SafetyLimits()).connect()
+
+
+def test_motors_off_and_manual_mode_refuse_connect_and_motion(ctl, egm_port, robot):
+    ctl.set_ctrlstate("motoroff")
+    with pytest.raises(RobotNotReady, match="motors are off"):
+        robot.move_to(HOME, 50.0)
+    with pytest.raises(RobotNotReady, match="motors are off"):
+        AbbRobot(_config(ctl, egm_port), SafetyLimits()).connect()
+    ctl.set_ctrlstate("motoron")
+    ctl.set_opmode("MANR")
+    with pytest.raises(RobotNotReady, match="automatic mode"):
+        robot.move_to(HOME, 50.0)
+    assert ctl.variables["st_cmd"] == "0"
+
+
+def test_http_503_is_a_clear_error(ctl, egm_port):
+    ctl.faults.http_503 = True
+    with pytest.raises(Exception, match="503"):
+        AbbRobot(_config(ctl, egm_port), SafetyLimits()).connect()
+
+
+def test_controller_comm_timeout_ends_the_session(ctl, robot):
+    robot.move_to(HOME, 100.0)
+    ctl.faults.ignore_sensor = True
+    log = robot.follow(_trajectory(3.0))
+    assert log.aborted
+    assert 41822 in ctl.elog_codes
+    assert not ctl.motion.busy
+
+
+def test_close_logs_out(ctl, egm_port):
+    r = AbbRobot(_config(ctl, egm_port), SafetyLimits())
+    r.connect()
+    assert ctl.rws_sessions == 1
+    r.close()
+    assert ctl.rws_sessions == 0
