@@ -41,41 +41,53 @@ def undistort_normalized(pix: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.nd
 
 
 class Eye:
-    """A camera of the stereo pair, with rays expressed in the left (reference) camera frame."""
+    """A camera of the stereo pair, with rays expressed in the left (reference) camera frame.
+
+    The coarse grid has points at pixel x = STEP_PX * i + (STEP_PX - 1) / 2 for i = -1 .. W/STEP_PX
+    (one extra cell each side), so cv2.resize's bilinear upsampling of a coarse array lands exactly on
+    the full-resolution pixels after cropping one cell.
+    """
 
     def __init__(
         self, K: np.ndarray, D: np.ndarray, R: np.ndarray, T: np.ndarray, size: tuple[int, int]
     ):
         self.K, self.D = K, D
-        self.rvec = cv2.Rodrigues(R)[0].ravel()
+        self.R = np.asarray(R, dtype=float)
         self.tvec = np.asarray(T, dtype=float).ravel()
         self.size = size
         w, h = size
-        xs = np.arange(0, w + STEP_PX, STEP_PX, dtype=float)
-        ys = np.arange(0, h + STEP_PX, STEP_PX, dtype=float)
+        half = (STEP_PX - 1) / 2
+        xs = STEP_PX * np.arange(-1, w // STEP_PX + 1) + half
+        ys = STEP_PX * np.arange(-1, -(-h // STEP_PX) + 1) + half
         self.grid_shape = (len(ys), len(xs))
         gx, gy = np.meshgrid(xs, ys)
-        norm = undistort_normalized(np.column_stack([gx.ravel(), gy.ravel()]), K, D)
+        self.grid_px = np.column_stack([gx.ravel(), gy.ravel()])
+        norm = undistort_normalized(self.grid_px, K, D)
         rays_eye = np.column_stack([norm, np.ones(len(norm))])
         # X_eye = R X_ref + T  =>  rays in the reference frame are R^T d, from centre -R^T T.
-        self.rays = rays_eye @ R
-        self.centre = -R.T @ self.tvec
-        fx, fy = np.meshgrid(
-            np.arange(w, dtype=np.float32) / STEP_PX, np.arange(h, dtype=np.float32) / STEP_PX
-        )
-        self._up_map = cv2.convertMaps(fx, fy, cv2.CV_16SC2)
+        self.rays = rays_eye @ self.R
+        self.centre = -self.R.T @ self.tvec
         r = np.hypot((gx - K[0, 2]) / (w / 2), (gy - K[1, 2]) / (h / 2)) / np.sqrt(2)
-        self.radius = r.astype(np.float32)  # 0 at the principal point, ~1 in the corners
+        self.radius = r.astype(np.float32).ravel()  # 0 at the principal point, ~1 in the corners
         ix, iy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         self.identity = np.dstack([ix, iy])
 
     def upsample(self, coarse: np.ndarray) -> np.ndarray:
-        """Bilinear interpolation of a coarse-grid array (grid shape, C channels) to full resolution."""
-        return cv2.remap(coarse, self._up_map[0], self._up_map[1], cv2.INTER_LINEAR)
+        """Bilinear interpolation of a coarse-grid array (grid shape [, C]) to full resolution."""
+        gh, gw = self.grid_shape
+        big = cv2.resize(coarse, (gw * STEP_PX, gh * STEP_PX), interpolation=cv2.INTER_LINEAR)
+        w, h = self.size
+        return big[STEP_PX : STEP_PX + h, STEP_PX : STEP_PX + w]
 
     def project(self, points_ref: np.ndarray) -> np.ndarray:
-        """Reference-frame 3D points (N, 3) -> raw pixel coordinates (N, 2) in this camera."""
-        img, _ = cv2.projectPoints(
-            points_ref.reshape(-1, 1, 3), self.rvec, self.tvec, self.K, self.D
-        )
-        return img.reshape(-1, 2)
+        """Reference-frame 3D points (N, 3) -> raw pixel coordinates (N, 2), OpenCV's lens model."""
+        p = points_ref @ self.R.T + self.tvec
+        x, y = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]
+        k1, k2, p1, p2 = self.D[:4]
+        k3 = self.D[4] if len(self.D) > 4 else 0.0
+        r2 = x * x + y * y
+        rad = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        K = self.K
+        return np.column_stack([K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]])

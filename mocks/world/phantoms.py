@@ -22,7 +22,7 @@ BACKGROUND_BGR = (18.0, 16.0, 22.0)
 
 @dataclass(frozen=True)
 class Phantom:
-    """One plate: albedo (BGR uint8), relief (mm) with its slopes, and how shiny it is."""
+    """One plate: albedo (BGRA uint8: 4 channels remap fastest), relief (mm) with its slopes, and how shiny it is."""
 
     albedo: np.ndarray
     height_mm: np.ndarray
@@ -155,7 +155,7 @@ def _tissue(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float, fl
     t = np.clip(0.5 + 0.22 * blotch + 0.12 * fibres, 0, 1)[..., None]
     albedo = base * (1 - t) + dark * t
     albedo += (6.0 * grain + 5.0 * fibres)[..., None]
-    albedo += (fascia[..., None] * np.array([90, 85, 45], np.float32)).clip(0, 80)
+    albedo += (fascia[..., None] * np.array([70, 85, 60], np.float32)).clip(0, 70)
     albedo = albedo * (1 - 0.65 * vessels[..., None]) + np.array([40, 30, 110], np.float32) * (
         0.65 * vessels[..., None]
     )
@@ -177,20 +177,20 @@ def _print3d(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float, f
     rshape = _relief_shape(PLATE_MM)
     ru, rv = _uv_grid(rshape, RELIEF_TEXEL_MM)
     height = np.zeros(rshape, np.float32)
-    for _ in range(60):
+    for _ in range(160):
         cu, cv_ = rng.uniform(-75, 75), rng.uniform(-55, 55)
-        sigma = rng.uniform(2.0, 8.0)
+        sigma = rng.uniform(1.5, 6.0)
         height += rng.uniform(-1.5, 2.5) * np.exp(
             -((ru - cu) ** 2 + (rv - cv_) ** 2) / (2 * sigma**2)
         )
     ridges = np.zeros(rshape, np.uint8)
-    for _ in range(10):
+    for _ in range(30):
         p0 = (int(rng.uniform(0, rshape[1])), int(rng.uniform(0, rshape[0])))
         p1 = (int(p0[0] + rng.normal(0, 120)), int(p0[1] + rng.normal(0, 120)))
         cv2.line(ridges, p0, p1, 255, int(rng.integers(3, 8)), cv2.LINE_AA)
     height += 1.2 * cv2.GaussianBlur(ridges.astype(np.float32) / 255.0, (0, 0), 2.5)
     height = cv2.GaussianBlur(height, (0, 0), 1.5)
-    return albedo, height, 0.9, 40.0
+    return albedo, height, 0.5, 60.0
 
 
 def _checkerboard(
@@ -207,7 +207,7 @@ def _checkerboard(
     inside = (np.abs(u) < (spec.cols + 1) / 2 * sq) & (np.abs(v) < (spec.rows + 1) / 2 * sq)
     inside_f = cv2.GaussianBlur(inside.astype(np.float32), (3, 3), 0)
     val = 0.5 - 0.5 * su * sv  # corner (0, 0)'s upper-left square is black
-    grey = 225.0 * (1 - inside_f) + (28.0 + 197.0 * val) * inside_f
+    grey = 225.0 - 197.0 * (1.0 - val) * inside_f
     albedo = np.repeat(grey[..., None], 3, axis=2).astype(np.float32)
     height = np.zeros(_relief_shape(size), np.float32)
     return albedo, height, 0.05, 8.0, size
@@ -271,7 +271,7 @@ def build_phantom(
         raise ValueError(f"unknown phantom {kind!r}")
     _paint_dots(albedo, size, dots_uv_mm, dot_radius_mm)
     height = (height * relief_scale).astype(np.float32)
-    albedo_u8 = np.clip(albedo + 0.5, 0, 255).astype(np.uint8)
+    albedo_u8 = cv2.cvtColor(np.clip(albedo + 0.5, 0, 255).astype(np.uint8), cv2.COLOR_BGR2BGRA)
     for arr in (albedo_u8, height):
         arr.setflags(write=False)
     slope = _slope(height)

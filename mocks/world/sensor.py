@@ -7,6 +7,8 @@ import numpy as np
 
 from mocks.world.config import MaskConfig
 
+BANK_PAD = 64  # distinct noise windows per axis in the bank
+
 
 def mask_image(mask: MaskConfig | None, size: tuple[int, int]) -> np.ndarray | None:
     """(H, W, 3) uint8 keep-mask (255 visible, 0 occluded), or None when nothing is masked."""
@@ -24,19 +26,36 @@ def mask_image(mask: MaskConfig | None, size: tuple[int, int]) -> np.ndarray | N
 
 
 class Sensor:
-    """Adds seeded Gaussian read noise (DN) and blacks out the mask, in place and in two passes."""
+    """Gaussian read noise (DN) and the mask, applied in a few saturating uint8 passes.
 
-    def __init__(self, noise_sigma: float, keep: np.ndarray | None, size: tuple[int, int]):
-        self.noise_sigma = noise_sigma
+    Drawing 6 M normal samples per frame costs more than the rest of the render, so the noise comes
+    from a seeded bank of per-pixel samples, read at a frame-seeded offset (4096 distinct windows):
+    independent of the scene and of motion, like read noise.
+    """
+
+    def __init__(
+        self, noise_sigma: float, keep: np.ndarray | None, size: tuple[int, int], seed: int
+    ):
         self.keep = keep
-        self._noise = np.empty((size[1], size[0], 3), np.int16)
+        self.size = size
+        self._bank: tuple[np.ndarray, np.ndarray] | None = None
+        if noise_sigma > 0:
+            w, h = size
+            rng = np.random.default_rng(seed)
+            n = np.rint(rng.normal(0.0, noise_sigma, (h + BANK_PAD, 3 * (w + BANK_PAD))))
+            n = np.clip(n, -255, 255).astype(np.int16)
+            self._bank = (
+                np.clip(n, 0, None).astype(np.uint8),
+                np.clip(-n, 0, None).astype(np.uint8),
+            )
 
     def apply(self, image: np.ndarray, seed: int) -> np.ndarray:
-        """Noise drawn from cv2's RNG seeded with `seed`, so a frame is reproducible."""
-        if self.noise_sigma > 0:
-            cv2.setRNGSeed(seed)
-            cv2.randn(self._noise, 0.0, self.noise_sigma)
-            image = cv2.add(image, self._noise, dtype=cv2.CV_8U)
+        """The noisy, masked frame; the same `seed` gives the same noise."""
+        if self._bank is not None:
+            w, h = self.size
+            dy, dx = seed % BANK_PAD, 3 * ((seed // BANK_PAD) % BANK_PAD)
+            pos, neg = (b[dy : dy + h, dx : dx + 3 * w].reshape(h, w, 3) for b in self._bank)
+            image = cv2.subtract(cv2.add(image, pos), neg)
         if self.keep is not None:
             image = cv2.bitwise_and(image, self.keep)
         return image
