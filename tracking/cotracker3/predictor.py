@@ -46,7 +46,7 @@ def resize_video(video: Tensor, shape: tuple[int, int]) -> Tensor:
     return out.reshape(B, T, C, *shape)
 
 
-def _scale(size_from: tuple[int, int], size_to: tuple[int, int], ref: Tensor) -> Tensor:
+def scale_xy(size_from: tuple[int, int], size_to: tuple[int, int], ref: Tensor) -> Tensor:
     """Per-axis (x, y) factor mapping align-corners pixel coords between two (H, W) sizes."""
     (h0, w0), (h1, w1) = size_from, size_to
     return ref.new_tensor([(w1 - 1) / (w0 - 1), (h1 - 1) / (h0 - 1)])
@@ -95,7 +95,7 @@ class OfflinePredictor:
         video = resize_video(video.to(device, self.dtype), self.interp_shape)
         if queries is not None:
             queries = queries.to(device, self.dtype).clone()
-            queries[:, :, 1:] *= _scale((H, W), self.interp_shape, queries)
+            queries[:, :, 1:] *= scale_xy((H, W), self.interp_shape, queries)
         elif grid_size > 0:
             pts = grid_points(grid_size, self.interp_shape, device)
             queries = _with_frame(pts, grid_query_frame).repeat(B, 1, 1).to(self.dtype)
@@ -121,7 +121,7 @@ class OfflinePredictor:
             t_q = queries[b, :n_user, 0].to(torch.int64)
             tracks[b, t_q, arange] = queries[b, :n_user, 1:]
             visible[b, t_q, arange] = True
-        tracks = tracks * _scale(self.interp_shape, (H, W), tracks)
+        tracks = tracks * scale_xy(self.interp_shape, (H, W), tracks)
         return Prediction(tracks, visible, vis, conf)
 
     def _backward(
@@ -176,7 +176,7 @@ class OnlinePredictor:
         device = next(self.model.parameters()).device
         if queries is not None:
             queries = queries.to(device, self.dtype).clone()
-            queries[:, :, 1:] *= _scale(video_hw, self.interp_shape, queries)
+            queries[:, :, 1:] *= scale_xy(video_hw, self.interp_shape, queries)
             self.n_user = queries.shape[1]
             if self.add_support_grid:
                 grid = grid_points(SUPPORT_GRID_SIZE, self.interp_shape, device)
@@ -195,17 +195,23 @@ class OnlinePredictor:
         """Absolute index of the first frame the next chunk must start with."""
         return self.model.state.ind
 
-    @torch.no_grad()
     def step(self, chunk: Tensor) -> Prediction:
         """chunk (B, T, 3, H, W) RGB 0..255 starting at :attr:`next_frame`."""
+        H, W = chunk.shape[-2:]
+        device = next(self.model.parameters()).device
+        video = resize_video(chunk.to(device, self.dtype), self.interp_shape)
+        return self.step_resized(video, (H, W))
+
+    @torch.no_grad()
+    def step_resized(self, video: Tensor, video_hw: tuple[int, int]) -> Prediction:
+        """As :meth:`step`, for frames already resized to the model resolution."""
         if self.queries is None:
             raise RuntimeError("call start() first")
-        H, W = chunk.shape[-2:]
+        H, W = video_hw
         device = self.queries.device
-        video = resize_video(chunk.to(device, self.dtype), self.interp_shape)
         with _autocast(device, self.amp_dtype):
             tracks, vis, conf = self.model(video, self.queries, iters=PREDICTOR_ITERS)
         n = self.n_user
         tracks, vis, conf = (x[:, :, :n].to(self.dtype) for x in (tracks, vis, conf))
         visible = vis * conf > ONLINE_VIS_THRESHOLD
-        return Prediction(tracks * _scale(self.interp_shape, (H, W), tracks), visible, vis, conf)
+        return Prediction(tracks * scale_xy(self.interp_shape, (H, W), tracks), visible, vis, conf)

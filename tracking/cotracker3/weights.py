@@ -1,0 +1,230 @@
+"""Official CoTracker3 checkpoints: download, record size + sha256, verify and load strictly.
+
+The checksums are recorded on first download in ``cotracker3_weights.json`` beside the files
+(trust on first use); later checks compare against that record.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import torch
+
+from tracking.cotracker3.model import CoTracker3Base
+from tracking.cotracker3.offline import CoTracker3Offline
+from tracking.cotracker3.online import CoTracker3Online
+
+log = logging.getLogger(__name__)
+
+Kind = Literal["online", "offline"]
+BASE_URL = "https://huggingface.co/facebook/cotracker3/resolve/main"
+FILENAMES: dict[Kind, str] = {"online": "scaled_online.pth", "offline": "scaled_offline.pth"}
+URLS: dict[Kind, str] = {k: f"{BASE_URL}/{name}" for k, name in FILENAMES.items()}
+MANIFEST = "cotracker3_weights.json"
+WINDOW_LEN: dict[Kind, int] = {"online": 16, "offline": 60}
+ENV_DIR = "STEREOTAP_WEIGHTS_DIR"
+HOW_TO_GET = "run `stereotap weights download [--dir D]` or fetch it from {url}"
+
+
+class WeightsError(OSError):
+    """A checkpoint is unusable: wrong size or checksum, unreadable, or not loadable strictly."""
+
+
+class WeightsMissingError(WeightsError, FileNotFoundError):
+    """A checkpoint file is not where it was looked for."""
+
+
+@dataclass(frozen=True)
+class WeightsCheck:
+    """Outcome of checking one checkpoint file."""
+
+    path: Path
+    kind: Kind
+    size: int
+    sha256: str
+    recorded: bool  # True when size and sha256 were compared with the manifest
+
+
+def default_dir() -> Path:
+    """Where checkpoints live unless told otherwise ($STEREOTAP_WEIGHTS_DIR or the user cache)."""
+    env = os.environ.get(ENV_DIR)
+    if env:
+        return Path(env).expanduser()
+    return Path.home() / ".cache" / "stereotap" / "cotracker3"
+
+
+def default_path(kind: Kind, directory: Path | None = None) -> Path:
+    """The expected location of the ``kind`` checkpoint."""
+    return (directory or default_dir()) / FILENAMES[kind]
+
+
+def kind_of(path: Path) -> Kind | None:
+    """Guess the checkpoint kind from its file name (None if it says neither)."""
+    name = path.name.lower()
+    for kind in ("offline", "online"):
+        if kind in name:
+            return kind  # type: ignore[return-value]
+    return None
+
+
+def sha256_of(path: Path, chunk: int = 1 << 20) -> str:
+    """Hex sha256 of a file."""
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _read_manifest(directory: Path) -> dict[str, dict[str, object]]:
+    path = directory / MANIFEST
+    if not path.exists():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise WeightsError(f"{path}: unreadable checksum record ({err})") from err
+
+
+def _write_manifest(directory: Path, manifest: dict[str, dict[str, object]]) -> None:
+    tmp = directory / (MANIFEST + ".tmp")
+    tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    tmp.replace(directory / MANIFEST)
+
+
+def _missing(path: Path, kind: Kind | None) -> WeightsMissingError:
+    url = URLS[kind] if kind else BASE_URL
+    return WeightsMissingError(
+        f"CoTracker3 weights not found: {path}; " + HOW_TO_GET.format(url=url)
+    )
+
+
+def build_model(kind: Kind) -> CoTracker3Base:
+    """A fresh, randomly initialised model of the given kind (eval mode)."""
+    model = CoTracker3Online() if kind == "online" else CoTracker3Offline()
+    return model.eval()
+
+
+def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
+    """Load a checkpoint's state_dict as float32 tensors, unwrapping a top-level ``model`` key."""
+    path = Path(path)
+    if not path.is_file():
+        raise _missing(path, kind_of(path))
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many kinds on corrupt files
+        raise WeightsError(f"{path}: cannot be read as a torch checkpoint ({err})") from err
+    if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
+        state = state["model"]
+    if not isinstance(state, dict):
+        raise WeightsError(f"{path}: expected a state_dict, found {type(state).__name__}")
+    return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
+
+
+def _kind_from_state(path: Path, state: dict[str, torch.Tensor]) -> Kind:
+    emb = state.get("time_emb")
+    rows = int(emb.shape[1]) if emb is not None and emb.ndim == 3 else -1
+    for kind, length in WINDOW_LEN.items():
+        if rows == length:
+            return kind
+    raise WeightsError(f"{path}: not a CoTracker3 online/offline checkpoint (time_emb rows {rows})")
+
+
+def load_weights(model: CoTracker3Base, path: Path) -> None:
+    """Load a checkpoint into ``model`` strictly; errors name the file and what is wrong."""
+    state = read_state_dict(path)
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as err:
+        raise WeightsError(
+            f"{path}: does not match the {type(model).__name__} layout: {err}"
+        ) from err
+
+
+def load_model(
+    kind: Kind, path: Path | None = None, device: str | torch.device = "cpu"
+) -> CoTracker3Base:
+    """Build a ``kind`` model and load its checkpoint (default location unless ``path``)."""
+    path = Path(path) if path is not None else default_path(kind)
+    if not path.is_file():
+        raise _missing(path, kind)
+    model = build_model(kind)
+    load_weights(model, path)
+    return model.to(device)
+
+
+def check_weights(path: Path) -> WeightsCheck:
+    """Verify one file: size + sha256 against the manifest beside it (if recorded), strict load."""
+    path = Path(path)
+    if not path.is_file():
+        raise _missing(path, kind_of(path))
+    size = path.stat().st_size
+    digest = sha256_of(path)
+    record = _read_manifest(path.parent).get(path.name)
+    if record is not None and (record.get("size") != size or record.get("sha256") != digest):
+        raise WeightsError(
+            f"{path}: size/sha256 {size}/{digest[:12]}... differ from the recorded "
+            f"{record.get('size')}/{str(record.get('sha256'))[:12]}...; the file is damaged or "
+            "replaced; delete it and " + HOW_TO_GET.format(url=URLS.get(kind_of(path) or "online"))
+        )
+    state = read_state_dict(path)
+    kind = _kind_from_state(path, state)
+    model = build_model(kind)
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as err:
+        raise WeightsError(f"{path}: strict load into the {kind} model failed: {err}") from err
+    return WeightsCheck(path, kind, size, digest, record is not None)
+
+
+def download_weights(
+    directory: Path | None = None,
+    kinds: tuple[Kind, ...] = ("online", "offline"),
+    force: bool = False,
+    urls: dict[Kind, str] | None = None,
+) -> list[WeightsCheck]:
+    """Fetch the official checkpoints into ``directory``, record and verify them.
+
+    A file already present is kept (and verified) unless ``force``. The first download records
+    its size and sha256 in the manifest; later downloads must match the record.
+    """
+    directory = Path(directory) if directory is not None else default_dir()
+    directory.mkdir(parents=True, exist_ok=True)
+    urls = urls or URLS
+    manifest = _read_manifest(directory)
+    results = []
+    for kind in kinds:
+        dest = directory / FILENAMES[kind]
+        if force or not dest.is_file():
+            _fetch(urls[kind], dest)
+        if dest.name not in manifest:
+            manifest[dest.name] = {
+                "size": dest.stat().st_size,
+                "sha256": sha256_of(dest),
+                "url": urls[kind],
+            }
+            _write_manifest(directory, manifest)
+            log.info("recorded %s (%d bytes)", dest, manifest[dest.name]["size"])
+        results.append(check_weights(dest))
+    return results
+
+
+def _fetch(url: str, dest: Path) -> None:
+    """Download to a temporary file beside ``dest`` and move it into place when complete."""
+    tmp = dest.with_suffix(dest.suffix + ".part")
+    log.info("downloading %s -> %s", url, dest)
+    try:
+        with urllib.request.urlopen(url, timeout=60) as resp, tmp.open("wb") as out:
+            while block := resp.read(1 << 20):
+                out.write(block)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise WeightsError(f"download of {url} failed: {err}") from err
+    tmp.replace(dest)
