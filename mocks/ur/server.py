@@ -391,8 +391,8 @@ class MockURControllerProcess:
         """Cycle until told to shut down; answer the parent's control messages in between."""
         next_t = time.monotonic()
         while not self.stopping.is_set():
-            while conn.poll():
-                self._control(conn)
+            while not self.stopping.is_set() and conn.poll():
+                self._control(conn)  # a closed pipe (parent gone) sets `stopping`
             self._cycle()
             next_t += self.period_s
             delay = next_t - time.monotonic()

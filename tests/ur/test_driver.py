@@ -1,0 +1,175 @@
+"""URRobot against the mock UR controller: positioning, streaming, bad input and faults."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from drivers.robot import ConnectionFailed, Robot, RobotNotReady
+from drivers.safety import SafetyViolation
+from drivers.ur import URRobot
+from mocks.ur import MockURController
+from protocol.pose import Pose
+from protocol.rig import RobotConfig, SafetyLimits
+from protocol.trajectory import Trajectory, TrajectorySpec, generate_trajectory
+
+pytestmark = pytest.mark.network
+
+HOST = "127.0.0.3"
+RATE_HZ = 250.0
+HOME = Pose((400.0, 0.0, 300.0), (0.0, 1.0, 0.0, 0.0))
+LIMITS = SafetyLimits()
+
+
+def _config(**kw: object) -> RobotConfig:
+    base: dict[str, object] = {
+        "host": HOST,
+        "rtde_frequency_hz": RATE_HZ,
+        "feedback_timeout_s": 0.3,
+    }
+    base.update(kw)
+    return RobotConfig(**base)  # type: ignore[arg-type]
+
+
+@pytest.fixture(scope="module")
+def mock() -> Iterator[MockURController]:
+    with MockURController(HOST, initial_pose=HOME) as m:
+        yield m
+
+
+@pytest.fixture
+def robot(mock: MockURController) -> Iterator[URRobot]:
+    mock.restore_link()
+    mock.clear_faults()
+    r = URRobot(_config(), LIMITS)
+    r.connect()
+    r.move_to(HOME, 100.0)
+    yield r
+    r.close()
+
+
+def _trajectory(duration_s: float = 2.0, speed_mm_s: float = 50.0, seed: int = 1):
+    spec = TrajectorySpec(
+        stage="xyz",
+        speed_mm_s=speed_mm_s,
+        duration_s=duration_s,
+        centre_mm=HOME.position_mm,
+        seed=seed,
+    )
+    return generate_trajectory(spec, rate_hz=RATE_HZ)
+
+
+def test_satisfies_the_robot_protocol() -> None:
+    assert isinstance(URRobot(_config(), LIMITS), Robot)
+
+
+def test_move_to_reaches_the_target_and_reports_it(robot: URRobot, mock: MockURController) -> None:
+    target = HOME.with_position(np.array([420.0, -15.0, 310.0]))
+    robot.move_to(target, 80.0)
+    sample = robot.current_pose()
+    assert np.allclose(sample.pose.position, target.position, atol=1e-3)
+    assert np.allclose(mock.actual_position_mm(), target.position, atol=1e-3)
+    assert abs(sample.t_host_s - time.monotonic()) < 0.1
+    state = robot.state()
+    assert state.motors_on and state.program_running and state.problems() == []
+
+
+def test_follow_streams_with_feedback_at_the_controller_rate(
+    robot: URRobot, mock: MockURController
+) -> None:
+    traj = _trajectory()
+    run = robot.follow(traj)
+    assert not run.aborted, run.abort_reason
+    # one sample per RTDE package: controller-clock spacing is the period; few polls missed
+    t_robot = np.array([s.t_robot_s for s in run.samples])
+    assert np.median(np.diff(t_robot)) == pytest.approx(1.0 / RATE_HZ, rel=1e-6)
+    assert run.loss_fraction < 0.1
+    assert run.feedback_rate_hz() > 0.8 * RATE_HZ  # on the host clock, even on a busy machine
+    assert len(run.command_t_s) == len(traj.resample(RATE_HZ).t_s)
+    t, p = run.positions_mm()
+    # feedback agrees with the arm's actual pose history on the host clock
+    truth = np.array([mock.actual_pose_at(ti).position for ti in t])
+    assert np.median(np.linalg.norm(truth - p, axis=1)) < 0.2
+    # and follows the commanded path closely (servo lag with feed-forward)
+    c_t, c_p = np.array(run.command_t_s), np.array(run.command_mm)
+    ref = np.stack([np.interp(t, c_t, c_p[:, k]) for k in range(3)], axis=1)
+    err = np.linalg.norm(ref - p, axis=1)
+    assert err.mean() < 0.5 and err.max() < 2.0
+    assert np.allclose(p[-1], traj.position_mm[-1], atol=0.5)
+    assert mock.state()["mode"] == "idle"
+    kinds = [e.kind for e in run.events]
+    assert kinds[0] == "start" and kinds[-1] == "end"
+
+
+def test_targets_outside_the_workspace_are_refused_before_motion(
+    robot: URRobot, mock: MockURController
+) -> None:
+    before = mock.actual_position_mm()
+    with pytest.raises(SafetyViolation):
+        robot.move_to(HOME.with_position(np.array([400.0, 0.0, 700.0])), 50.0)
+    with pytest.raises(SafetyViolation):
+        robot.move_to(HOME, LIMITS.max_speed_mm_s * 2)
+    with pytest.raises(SafetyViolation):  # the path must start where the arm is
+        robot.follow(_trajectory().shifted(np.array([20.0, 0.0, 0.0])))
+    t = np.linspace(0.0, 0.1, 26)
+    dash = HOME.position + np.outer(t, [300.0, 0.0, 0.0])  # 300 mm/s > the 250 mm/s limit
+    with pytest.raises(SafetyViolation, match="speed"):
+        robot.follow(Trajectory(t, dash, np.ones(len(t), dtype=bool)))
+    assert np.allclose(mock.actual_position_mm(), before, atol=1e-6)
+
+
+def test_unreachable_controller_fails_fast_with_a_clear_error() -> None:
+    t = time.monotonic()
+    with pytest.raises(ConnectionFailed, match=r"127\.0\.0\.9.*30004"):
+        URRobot(_config(host="127.0.0.9", connect_timeout_s=0.5), LIMITS).connect()
+    assert time.monotonic() - t < 2.0
+
+
+def test_protective_stop_mid_run_aborts_and_leaves_the_arm_stopped(
+    robot: URRobot, mock: MockURController
+) -> None:
+    timer = threading.Timer(0.6, mock.protective_stop)
+    timer.start()
+    try:
+        run = robot.follow(_trajectory(duration_s=3.0, seed=2))
+    finally:
+        timer.join()
+    assert run.aborted
+    assert "protective stop" in run.abort_reason
+    assert [e.kind for e in run.events].count("abort") == 1
+    t, _ = run.positions_mm()
+    assert 0.4 < t[-1] - t[0] < 1.5  # cut short, not the full 3 s
+    time.sleep(0.1)
+    state = mock.state()
+    assert state["speed_m_s"] == 0.0 and not state["program_running"]
+    assert "protective stop" in robot.state().detail
+    with pytest.raises(RobotNotReady):
+        robot.move_to(HOME, 50.0)
+
+
+def test_lost_connection_mid_run_aborts_within_the_feedback_timeout(
+    robot: URRobot, mock: MockURController
+) -> None:
+    cut_at: list[float] = []
+
+    def cut() -> None:
+        cut_at.append(time.monotonic())
+        mock.cut_link()
+
+    timer = threading.Timer(0.5, cut)
+    timer.start()
+    try:
+        run = robot.follow(_trajectory(duration_s=3.0, seed=3))
+    finally:
+        timer.join()
+    assert run.aborted
+    assert "RTDE" in run.abort_reason
+    abort_t = run.events[-1].t_host_s
+    assert abort_t - cut_at[0] < 0.3 + 0.2
+    time.sleep(0.2)
+    assert mock.state()["speed_m_s"] == 0.0
+    mock.restore_link()
