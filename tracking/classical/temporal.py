@@ -8,21 +8,10 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from tracking.classical.patches import to_grey
+from tracking.classical.patches import parabola_peak, to_grey
 from tracking.interfaces import TrackResult, check_points
 
 _LK_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
-
-
-def normalise_local(grey: np.ndarray, radius: int) -> np.ndarray:
-    """Locally zero-mean, unit-contrast version of an image as uint8 (gain/bias invariant),
-    so the anchor template still fits after brightness changes with distance to the light."""
-    img = grey.astype(np.float32)
-    k = (2 * radius + 1, 2 * radius + 1)
-    mean = cv2.boxFilter(img, -1, k)
-    var = cv2.boxFilter(img * img, -1, k) - mean * mean
-    out = (img - mean) / np.sqrt(np.maximum(var, 4.0))
-    return np.clip(out * 40.0 + 128.0, 0, 255).astype(np.uint8)
 
 
 @dataclass
@@ -53,21 +42,25 @@ class LKTracker:
 
     Points failing the forward-backward check (> `fb_threshold_px`) are reported invisible and
     re-acquired from the first-frame template when it fits again. With `anchor`, each point is
-    re-aligned to its first-frame patch (locally normalised) when that lands within
-    `anchor_max_shift_px` of the frame-to-frame estimate.
+    re-found each frame by its first-frame patch (ZNCC) within `anchor_search_px` of the
+    frame-to-frame estimate, so the track is tied to the first frame and does not drift.
     """
 
     win_size: int = 21
     max_level: int = 3
     fb_threshold_px: float = 1.0
     anchor: bool = True
-    anchor_win_size: int = 31
-    anchor_max_shift_px: float = 2.0
+    anchor_refine_px: int = 3
+    anchor_search_px: int = 32
+    anchor_patch_px: int = 32
+    min_anchor_score: float = 0.5
     latency_frames: int = 0
     _template: np.ndarray | None = field(default=None, repr=False)
     _template_pts: np.ndarray | None = field(default=None, repr=False)
+    _template_half: np.ndarray | None = field(default=None, repr=False)
     _prev: np.ndarray | None = field(default=None, repr=False)
     _pts: np.ndarray | None = field(default=None, repr=False)
+    _velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
     _index: int = field(default=0, repr=False)
 
     def initialize(self, frame: np.ndarray, points_xy: np.ndarray) -> TrackResult:
@@ -75,9 +68,11 @@ class LKTracker:
         pts = check_points(points_xy, frame.shape, "query points")
         grey = to_grey(frame)
         self._template = grey.copy()
+        self._template_half = cv2.pyrDown(grey)
         self._template_pts = pts.copy()
         self._prev = self._template
         self._pts = pts.copy()
+        self._velocity = np.zeros_like(pts)
         self._index = 0
         n = len(pts)
         return TrackResult(0, pts.copy(), np.ones(n, dtype=bool), np.ones(n))
@@ -93,23 +88,40 @@ class LKTracker:
             )
         grey = to_grey(frame)
         self._index += 1
+        pred = self._pts + self._velocity
         reach = self.win_size * (2**self.max_level)
-        roi = _Roi.around(self._pts, reach, grey.shape)
+        roi = _Roi.around(np.vstack([self._pts, pred]), reach, grey.shape)
         prev, cur = roi.crop(self._prev), roi.crop(grey)
         p0 = self._pts - roi.origin
-        p1, ok, fb_err = self._forward_backward(prev, cur, p0)
-        new = np.where(ok[:, None], p1 + roi.origin, self._pts)
+        p1, ok, fb_err = self._forward_backward(prev, cur, p0, p0)
+        new = np.where(ok[:, None], p1 + roi.origin, self._predict_lost(pred, p1 + roi.origin, ok))
         score = np.where(ok, np.exp(-fb_err), 0.0)
         if self.anchor:
             new, anchored = self._anchor(grey, new, ok)
+            score = np.where(anchored & ~ok, 0.5, score)
             ok = ok | anchored
-            score = np.where(anchored & (score == 0), 0.5, score)
         h, w = grey.shape[:2]
         inside = (new[:, 0] >= 0) & (new[:, 0] <= w - 1) & (new[:, 1] >= 0) & (new[:, 1] <= h - 1)
-        self._pts = np.where(inside[:, None], new, self._pts)
+        new = np.where(inside[:, None], new, self._pts)
+        step = new - self._pts
+        if np.any(ok & inside):
+            step = np.where((ok & inside)[:, None], step, np.median(step[ok & inside], axis=0))
+        self._velocity = step
+        self._pts = new
         self._prev = grey
         visible = ok & inside
         return [TrackResult(self._index, self._pts.copy(), visible, np.where(visible, score, 0.0))]
+
+    def _predict_lost(self, pred: np.ndarray, tracked: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """Positions for points LK lost: carried by the similarity motion of the tracked ones."""
+        if np.count_nonzero(ok) < 3:
+            return pred
+        M, _ = cv2.estimateAffinePartial2D(
+            self._pts[ok].astype(np.float32), tracked[ok].astype(np.float32)
+        )
+        if M is None:
+            return pred
+        return self._pts @ M[:, :2].T + M[:, 2]
 
     def flush(self) -> list[TrackResult]:
         """Nothing is ever pending."""
@@ -136,9 +148,9 @@ class LKTracker:
         return out.reshape(-1, 2).astype(np.float64), status.reshape(-1).astype(bool)
 
     def _forward_backward(
-        self, prev: np.ndarray, cur: np.ndarray, p0: np.ndarray
+        self, prev: np.ndarray, cur: np.ndarray, p0: np.ndarray, guess: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        p1, st1 = self._lk(prev, cur, p0, None, self.win_size, self.max_level)
+        p1, st1 = self._lk(prev, cur, p0, guess, self.win_size, self.max_level)
         back, st2 = self._lk(cur, prev, p1, p0, self.win_size, self.max_level)
         fb_err = np.linalg.norm(back - p0, axis=1)
         return p1, st1 & st2 & (fb_err <= self.fb_threshold_px), fb_err
@@ -146,33 +158,51 @@ class LKTracker:
     def _anchor(
         self, grey: np.ndarray, pts: np.ndarray, ok: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Re-align each point to its first-frame patch; returns points and where that held."""
+        """Re-find each point's first-frame patch near its estimate: coarse ZNCC at half
+        resolution over `anchor_search_px`, then sub-pixel ZNCC at full resolution.
+        ZNCC ignores gain and offset, so shading changes with distance do not bias it."""
         assert self._template is not None and self._template_pts is not None
-        win = self.anchor_win_size
-        margin = 2 * win
-        extent = np.maximum(np.ptp(self._template_pts, axis=0), np.ptp(pts, axis=0))
-        size = tuple(int(v) for v in np.ceil(extent) + 2 * margin + 1)
-        t_origin, tpl = _crop(self._template, self._template_pts, size)
-        c_origin, cur = _crop(grey, pts, size)
-        radius = win // 4
-        p1, status = self._lk(
-            normalise_local(tpl, radius), normalise_local(cur, radius),
-            self._template_pts - t_origin, pts - c_origin, win, 1,
-        )  # fmt: skip
-        p1 = p1 + c_origin
-        shift = np.linalg.norm(p1 - pts, axis=1)
-        limit = np.where(ok, self.anchor_max_shift_px, 2.0 * self.anchor_max_shift_px)
-        held = status & (shift <= limit)
-        return np.where(held[:, None], p1, pts), held
+        coarse, zncc = self._relocate(grey, pts)
+        s = self.anchor_patch_px | 1
+        r = self.anchor_refine_px
+        out = pts.copy()
+        held = zncc >= self.min_anchor_score
+        for i in np.flatnonzero(held):
+            tp, c = self._template_pts[i], coarse[i]
+            tpl = cv2.getRectSubPix(self._template, (s, s), (float(tp[0]), float(tp[1])))
+            search = cv2.getRectSubPix(grey, (s + 2 * r, s + 2 * r), (float(c[0]), float(c[1])))
+            res = cv2.matchTemplate(search, tpl, cv2.TM_CCOEFF_NORMED)
+            iy, ix = np.unravel_index(int(np.argmax(res)), res.shape)
+            if not (0 < ix < 2 * r and 0 < iy < 2 * r):
+                held[i] = False
+                continue
+            dx, dy = parabola_peak(res[iy], ix), parabola_peak(res[:, ix], iy)
+            out[i] = c + np.array([ix - r + dx, iy - r + dy])
+        return out, held
 
-
-def _crop(
-    image: np.ndarray, pts: np.ndarray, size: tuple[int, int]
-) -> tuple[np.ndarray, np.ndarray]:
-    """A (width, height) = `size` crop centred on the points' box, borders replicated."""
-    centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
-    origin = np.floor(centre - 0.5 * (np.array(size) - 1))
-    crop = cv2.getRectSubPix(
-        image, size, tuple(float(v) for v in origin + 0.5 * (np.array(size) - 1))
-    )
-    return origin, crop
+    def _relocate(self, grey: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Best ZNCC match of each first-frame patch within `anchor_search_px` of `pts`."""
+        assert self._template_half is not None and self._template_pts is not None
+        r = max(self.anchor_search_px // 2, 1)
+        s = (self.anchor_patch_px // 2) | 1
+        margin = 2 * (r + s) + 4
+        lo = 2 * np.floor((pts.min(axis=0) - margin) / 2)
+        hi = pts.max(axis=0) + margin
+        size = tuple(int(v) for v in 2 * np.ceil((hi - lo) / 2))
+        crop = cv2.getRectSubPix(
+            grey, size, tuple(float(v) for v in lo + 0.5 * (np.array(size) - 1))
+        )
+        half = cv2.pyrDown(crop)
+        out = pts.copy()
+        score = np.zeros(len(pts))
+        for i, (tp, p) in enumerate(zip(self._template_pts, pts, strict=True)):
+            tpl = cv2.getRectSubPix(self._template_half, (s, s), (tp[0] / 2, tp[1] / 2))
+            c = (p - lo) / 2
+            search = cv2.getRectSubPix(half, (s + 2 * r, s + 2 * r), (c[0], c[1]))
+            res = cv2.matchTemplate(search, tpl, cv2.TM_CCOEFF_NORMED)
+            iy, ix = np.unravel_index(int(np.argmax(res)), res.shape)
+            dx = parabola_peak(res[iy], ix)
+            dy = parabola_peak(res[:, ix], iy)
+            out[i] = lo + 2 * (c + np.array([ix - r + dx, iy - r + dy]))
+            score[i] = float(res[iy, ix])
+        return out, score
