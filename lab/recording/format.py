@@ -2,8 +2,8 @@
 
     RUN/manifest.json         RunManifest; `status: running` until a clean close
     RUN/frames.jsonl          one line per stereo pair: FrameMeta + where its images are
-    RUN/left/seg_00000.avi    lossless video segments (HuffYUV, BGR, bit-exact), one folder per eye
-    RUN/right/seg_00000.avi
+    RUN/left/seg_00000.avi    lossless video segments (HuffYUV, BGR, bit-exact), one folder per eye;
+    RUN/right/seg_00000.avi   or, with codec "raw", seg_00000.bgr: the BGR bytes of frame after frame
     RUN/robot.jsonl           RobotSample per line
     RUN/tracks.jsonl          TrackSample per line
     RUN/events.jsonl          Event per line
@@ -30,15 +30,15 @@ ROBOT = "robot.jsonl"
 TRACKS = "tracks.jsonl"
 EVENTS = "events.jsonl"
 EYES = ("left", "right")
-VIDEO_FOURCC = "HFYU"
-VIDEO_SUFFIX = ".avi"
+VIDEO_SUFFIX: dict[str, str] = {"HFYU": ".avi", "raw": ".bgr"}
 
 RunStatus = Literal["running", "complete", "aborted"]
+Codec = Literal["HFYU", "raw"]
 
 
-def segment_path(run_dir: Path, eye: str, segment: int) -> Path:
+def segment_path(run_dir: Path, eye: str, segment: int, codec: Codec = "HFYU") -> Path:
     """Where segment `segment` of one eye lives."""
-    return run_dir / eye / f"seg_{segment:05d}{VIDEO_SUFFIX}"
+    return run_dir / eye / f"seg_{segment:05d}{VIDEO_SUFFIX[codec]}"
 
 
 class VideoFormat(BaseModel):
@@ -46,8 +46,7 @@ class VideoFormat(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    codec: str = VIDEO_FOURCC
-    container: str = VIDEO_SUFFIX.lstrip(".")
+    codec: Codec = "HFYU"
     pixel_format: str = "bgr24"
     width: int = 0
     height: int = 0

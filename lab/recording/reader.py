@@ -54,6 +54,25 @@ def read_jsonl(path: Path, parse: Callable[[dict[str, Any]], T]) -> list[T]:
     return out
 
 
+class _RawReader:
+    """Frames of a raw BGR segment, with VideoCapture's read/release."""
+
+    def __init__(self, path: Path, shape: tuple[int, int, int]) -> None:
+        self._shape = shape
+        self._file = open(path, "rb") if path.exists() else None  # noqa: SIM115
+
+    def read(self) -> tuple[bool, np.ndarray | None]:
+        n = int(np.prod(self._shape))
+        data = self._file.read(n) if self._file is not None else b""
+        if len(data) < n:
+            return False, None
+        return True, np.frombuffer(data, np.uint8).reshape(self._shape).copy()
+
+    def release(self) -> None:
+        if self._file is not None:
+            self._file.close()
+
+
 class RunReader:
     """The records and frames of one run folder."""
 
@@ -92,7 +111,7 @@ class RunReader:
     def frames(self) -> Iterator[StereoFrame]:
         """The recorded pairs, bit-exact, with their original timing; stops at a lost tail."""
         index = self.frame_index()
-        caps: dict[str, cv2.VideoCapture] = {}
+        caps: dict[str, cv2.VideoCapture | _RawReader] = {}
         current = -1
         try:
             for meta, segment, _ in index:
@@ -113,8 +132,11 @@ class RunReader:
             for cap in caps.values():
                 cap.release()
 
-    def _open(self, eye: str, segment: int) -> cv2.VideoCapture:
-        path = fmt.segment_path(self.run_dir, eye, segment)
+    def _open(self, eye: str, segment: int) -> cv2.VideoCapture | _RawReader:
+        video = self.manifest.video
+        path = fmt.segment_path(self.run_dir, eye, segment, video.codec)
+        if video.codec == "raw":
+            return _RawReader(path, (video.height, video.width, 3))
         cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
         if not cap.isOpened() and self.status == "complete":
             raise OSError(f"{path}: cannot open the video segment of a complete run")

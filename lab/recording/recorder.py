@@ -1,7 +1,9 @@
 """Writes a run folder as the run happens: manifest first, then append-only, flushed records.
 
 Frames go through a bounded queue to one writer thread per eye (OpenCV's encoder releases the
-GIL, so the two eyes encode in parallel). A full queue either blocks the caller (offline use,
+GIL, so the two eyes encode in parallel). Codec "HFYU" (HuffYUV in AVI) halves the size for about
+half a core per 1080p30 eye; codec "raw" appends the BGR bytes (no CPU, 373 MB/s for stereo
+1080p30, and every frame is on disk as soon as it is written). A full queue either blocks the caller (offline use,
 exact recordings) or drops the pair and counts it (live use, capture must not stall).
 """
 
@@ -47,11 +49,27 @@ def software_versions() -> dict[str, str]:
     }
 
 
+class _RawWriter:
+    """Appends frames' bytes to a file, flushing each one."""
+
+    def __init__(self, path: Path) -> None:
+        self._file = open(path, "ab")  # noqa: SIM115 - closed in release()
+
+    def write(self, image: np.ndarray) -> None:
+        self._file.write(np.ascontiguousarray(image).data)
+        self._file.flush()
+
+    def release(self) -> None:
+        self._file.close()
+
+
 class _EyeWriter:
     """One eye's encoder thread: segments of lossless video, opened as frames arrive."""
 
-    def __init__(self, run_dir: Path, eye: str, fps: float, max_queue: int) -> None:
-        self.run_dir, self.eye, self.fps = run_dir, eye, fps
+    def __init__(
+        self, run_dir: Path, eye: str, fps: float, max_queue: int, codec: fmt.Codec
+    ) -> None:
+        self.run_dir, self.eye, self.fps, self.codec = run_dir, eye, fps, codec
         (run_dir / eye).mkdir(parents=True, exist_ok=True)
         self.queue: queue.Queue[tuple[int, np.ndarray] | None] = queue.Queue(maxsize=max_queue)
         self.error: BaseException | None = None
@@ -60,7 +78,7 @@ class _EyeWriter:
         self._thread.start()
 
     def _run(self) -> None:
-        writer: cv2.VideoWriter | None = None
+        writer: cv2.VideoWriter | _RawWriter | None = None
         current = -1
         try:
             while (item := self.queue.get()) is not _STOP:
@@ -81,14 +99,15 @@ class _EyeWriter:
             if writer is not None:
                 writer.release()
 
-    def _open(self, segment: int, image: np.ndarray) -> cv2.VideoWriter:
-        path = fmt.segment_path(self.run_dir, self.eye, segment)
+    def _open(self, segment: int, image: np.ndarray) -> cv2.VideoWriter | _RawWriter:
+        path = fmt.segment_path(self.run_dir, self.eye, segment, self.codec)
+        if self.codec == "raw":
+            return _RawWriter(path)
         h, w = image.shape[:2]
-        writer = cv2.VideoWriter(
-            str(path), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*fmt.VIDEO_FOURCC), self.fps, (w, h)
-        )
+        fourcc = cv2.VideoWriter_fourcc(*self.codec)
+        writer = cv2.VideoWriter(str(path), cv2.CAP_FFMPEG, fourcc, self.fps, (w, h))
         if not writer.isOpened():
-            raise OSError(f"cannot open {path} for {fmt.VIDEO_FOURCC} video")
+            raise OSError(f"cannot open {path} for {self.codec} video")
         return writer
 
     def close(self) -> None:
@@ -106,6 +125,7 @@ class Recorder:
         config: BaseModel | None = None,
         calibration: BaseModel | None = None,
         segment_frames: int = 300,
+        codec: fmt.Codec = "HFYU",
         max_queue_frames: int = 16,
         block_when_full: bool = True,
         notes: dict[str, Any] | None = None,
@@ -130,7 +150,7 @@ class Recorder:
             versions=software_versions(),
             config=None if config is None else config.model_dump(mode="json"),
             calibration=None if calibration is None else calibration.model_dump(mode="json"),
-            video=fmt.VideoFormat(fps=fps, segment_frames=segment_frames),
+            video=fmt.VideoFormat(codec=codec, fps=fps, segment_frames=segment_frames),
             notes=notes or {},
         )
         self._write_manifest()
@@ -139,7 +159,9 @@ class Recorder:
             for name in (fmt.FRAMES, fmt.ROBOT, fmt.TRACKS, fmt.EVENTS)
         }
         self._file_locks = {name: threading.Lock() for name in self._files}
-        self._eyes = [_EyeWriter(self.run_dir, eye, fps, max_queue_frames) for eye in fmt.EYES]
+        self._eyes = [
+            _EyeWriter(self.run_dir, eye, fps, max_queue_frames, codec) for eye in fmt.EYES
+        ]
 
     def _write_manifest(self) -> None:
         atomic_write_text(self.run_dir / fmt.MANIFEST, self.manifest.model_dump_json(indent=2))

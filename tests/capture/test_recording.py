@@ -30,10 +30,12 @@ def noisy_pair(k: int, rng: np.random.Generator) -> StereoFrame:
     return StereoFrame(left, right, FrameMeta(k, k / 30, k / 30 + 0.001, k, k))
 
 
-def test_round_trip_is_bit_exact_across_segments(tmp_path):
+@pytest.mark.parametrize("codec", ["HFYU", "raw"])
+def test_round_trip_is_bit_exact_across_segments(tmp_path, codec):
     rng = np.random.default_rng(0)
     sent = [noisy_pair(k, rng) for k in range(25)]
-    with Recorder(tmp_path / "run", fps=30, config=RigConfig(), segment_frames=10) as rec:
+    rec = Recorder(tmp_path / "run", fps=30, config=RigConfig(), segment_frames=10, codec=codec)
+    with rec:
         for f in sent:
             assert rec.write_frame(f)
         for k in range(100):
@@ -46,10 +48,9 @@ def test_round_trip_is_bit_exact_across_segments(tmp_path):
     assert reader.status == "complete"
     assert reader.manifest.config["rig"] == "mock"
     assert reader.manifest.counts["frames"] == 25
+    suffix = ".avi" if codec == "HFYU" else ".bgr"
     assert sorted(p.name for p in (tmp_path / "run" / "left").iterdir()) == [
-        "seg_00000.avi",
-        "seg_00001.avi",
-        "seg_00002.avi",
+        f"seg_0000{k}{suffix}" for k in range(3)
     ]
     got = list(reader.frames())
     assert len(got) == 25
@@ -104,7 +105,7 @@ WRITER = textwrap.dedent(
     from lab.recording import Recorder
     from protocol.pose import Pose
     from protocol.records import FrameMeta, RobotSample, StereoFrame
-    rec = Recorder(sys.argv[1], fps=30, segment_frames=20)
+    rec = Recorder(sys.argv[1], fps=30, segment_frames=20, codec=sys.argv[2])
     k = 0
     while True:
         img = np.full((48, 64, 3), k % 256, np.uint8)
@@ -118,11 +119,12 @@ WRITER = textwrap.dedent(
 )
 
 
-def test_writer_killed_with_sigkill_leaves_readable_incomplete_run(tmp_path):
+@pytest.mark.parametrize("codec", ["HFYU", "raw"])
+def test_writer_killed_with_sigkill_leaves_readable_incomplete_run(tmp_path, codec):
     run = tmp_path / "run"
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.Popen(
-        [sys.executable, "-c", WRITER, str(run)], stdout=subprocess.PIPE, env=env, cwd=REPO
+        [sys.executable, "-c", WRITER, str(run), codec], stdout=subprocess.PIPE, env=env, cwd=REPO
     )
     try:
         assert proc.stdout is not None
@@ -137,6 +139,9 @@ def test_writer_killed_with_sigkill_leaves_readable_incomplete_run(tmp_path):
     logged = reader.frame_index()
     frames = list(reader.frames())
     assert len(logged) > 60
-    assert len(frames) >= 40  # at most the unflushed tail of the last segment is lost
+    if codec == "HFYU":
+        assert len(frames) >= 40  # at most the unflushed tail of the last segment is lost
+    else:
+        assert len(frames) >= len(logged) - 16  # at most the queued frames are lost
     assert all(f.left[0, 0, 0] == f.meta.seq % 256 for f in frames)
     assert len(reader.robot()) >= 8 * 60
