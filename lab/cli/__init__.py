@@ -24,6 +24,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "lab.cli.evaluate",
     "lab.cli.tracking",
     "lab.cli.recording",
+    "lab.cli.sim",
+    "lab.cli.experiment",
 )
 
 

@@ -27,6 +27,7 @@ class LightConfig(_Strict):
     position_cam_mm: tuple[float, float, float] = (2.25, -2.0, 0.0)
     intensity: float = Field(default=1.0, ge=0)
     ambient: float = Field(default=0.12, ge=0, le=1)
+    specular: float = Field(default=1.0, ge=0, description="multiplies the phantom's gloss")
     falloff: bool = True
 
 

@@ -1,8 +1,8 @@
 """One simulated camera: its rays on a coarse pixel grid, projection, and the coarse-to-full upsampling.
 
 Geometry is evaluated exactly on a grid every `STEP_PX` pixels (rays through the distorted lens) and
-interpolated bilinearly to full resolution; distortion, homography and the smooth relief vary slowly
-enough that the interpolation error stays far below 0.01 px.
+interpolated bilinearly to full resolution. Lens and plate pose vary slowly; the relief sets the step:
+at 8 px the map is within 0.05 px (tissue, 99th percentile) and 0.15 px (print ridges) of a 4 px grid.
 """
 
 from __future__ import annotations

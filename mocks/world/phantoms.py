@@ -188,7 +188,7 @@ def _print3d(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float, f
         p0 = (int(rng.uniform(0, rshape[1])), int(rng.uniform(0, rshape[0])))
         p1 = (int(p0[0] + rng.normal(0, 120)), int(p0[1] + rng.normal(0, 120)))
         cv2.line(ridges, p0, p1, 255, int(rng.integers(3, 8)), cv2.LINE_AA)
-    height += 1.2 * cv2.GaussianBlur(ridges.astype(np.float32) / 255.0, (0, 0), 2.5)
+    height += 1.2 * cv2.GaussianBlur(ridges.astype(np.float32) / 255.0, (0, 0), 4.0)
     height = cv2.GaussianBlur(height, (0, 0), 1.5)
     return albedo, height, 0.5, 60.0
 

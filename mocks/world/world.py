@@ -193,7 +193,7 @@ class StereoWorld:
         fall = (REFERENCE_DISTANCE_MM / dist[:, 0]) ** 2 if light.falloff else 1.0
         energy = light.intensity * fall * (1.0 - self.config.vignetting * eye.radius**2) * ok
         gain = energy * (light.ambient + (1 - light.ambient) * diffuse)
-        highlight = energy * ph.specular * spec * 255.0
+        highlight = energy * light.specular * ph.specular * spec * 255.0
         tex_map = (hit[:, :2] / TEXEL_MM + self._tex_offset).astype(np.float32)
         full_map = eye.upsample(tex_map.reshape(gh, gw, 2))
         image = cv2.remap(

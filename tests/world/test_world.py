@@ -6,11 +6,13 @@ import cv2
 import numpy as np
 import pytest
 
-from mocks.world import MaskConfig, StereoWorld, WorldConfig, paper_scope_calibration
+from mocks.world import LightConfig, MaskConfig, StereoWorld, WorldConfig, paper_scope_calibration
 from protocol.pose import Pose
 from tracking.geometry import StereoGeometry
 
-CLEAN = {"noise_sigma": 0.0, "vignetting": 0.0, "blur": False}
+# Flat lighting: shading across a dot would bias its centroid, which is not what these tests measure.
+FLAT_LIGHT = LightConfig(ambient=1.0, specular=0.0, falloff=False)
+CLEAN = {"noise_sigma": 0.0, "vignetting": 0.0, "blur": False, "light": FLAT_LIGHT}
 DOTS_UV_MM = [(0.0, 0.0), (-14.0, 9.0), (17.0, -6.0), (6.0, 12.0)]
 
 
