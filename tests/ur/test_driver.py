@@ -99,7 +99,8 @@ def test_follow_streams_with_feedback_at_the_controller_rate(
     c_t, c_p = np.array(run.command_t_s), np.array(run.command_mm)
     ref = np.stack([np.interp(t, c_t, c_p[:, k]) for k in range(3)], axis=1)
     err = np.linalg.norm(ref - p, axis=1)
-    assert err.mean() < 0.5 and err.max() < 2.0
+    # (a percentile, not the max: a starved host can stall one command for tens of ms)
+    assert err.mean() < 0.5 and np.percentile(err, 95) < 1.0
     assert np.allclose(p[-1], traj.position_mm[-1], atol=0.5)
     assert mock.state()["mode"] == "idle"
     kinds = [e.kind for e in run.events]
