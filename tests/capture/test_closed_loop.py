@@ -116,3 +116,17 @@ def test_replay_reproduces_mock_with_dropped_frames(tmp_path, xyz_trajectory):
     assert [f.meta for f in replay] == [f.meta for f in live]
     assert all(np.array_equal(a.left, b.left) for a, b in zip(live, replay, strict=True))
     assert pytest.approx(cam.stats().pairs) == 40
+
+
+def test_replay_cli_refuses_a_run_without_calibration(tmp_path, xyz_trajectory):
+    from typer.testing import CliRunner
+
+    from lab.cli import app
+    from protocol.errors import ConfigError
+
+    record_closed_loop(tmp_path / "run", xyz_trajectory, n_frames=3)
+    result = CliRunner().invoke(
+        app, ["replay", str(tmp_path / "run"), "--out", str(tmp_path / "o")]
+    )
+    assert isinstance(result.exception, ConfigError)
+    assert "no stereo calibration" in str(result.exception)

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.cameras import DeviceMissingError, FormatNotSupportedError, iter_frames
+from drivers.cameras import DeviceMissingError, FormatNotSupportedError, NoFramesError, iter_frames
 from drivers.cameras.v4l2 import V4L2StereoCamera
 from protocol.rig import CameraConfig
 
@@ -27,11 +27,7 @@ def config(left: Path, right: Path | None, **kw) -> CameraConfig:
     return CameraConfig(
         left_device=str(left),
         right_device=str(right) if right else None,
-        width=W,
-        height=H,
-        fps=30,
-        fourcc="HFYU",
-        **kw,
+        **{"width": W, "height": H, "fps": 30, "fourcc": "HFYU", **kw},
     )
 
 
@@ -87,3 +83,17 @@ def test_wrong_size_is_format_error(tmp_path):
     write_video(tmp_path / "r.avi", 0, width=80)
     with pytest.raises(FormatNotSupportedError, match="size 80x48 instead of 64x48"):
         V4L2StereoCamera(config(tmp_path / "l.avi", tmp_path / "r.avi"), api=cv2.CAP_ANY)
+
+
+def test_no_pair_within_timeout_is_no_frames_error(tmp_path):
+    write_video(tmp_path / "l.avi", 0)
+    write_video(tmp_path / "r.avi", 0)
+    cam = V4L2StereoCamera(
+        config(tmp_path / "l.avi", tmp_path / "r.avi", fps=2), api=cv2.CAP_ANY, pace=True
+    )
+    try:
+        cam.read(2.0)  # the first pair comes at once, the next only after 0.5 s
+        with pytest.raises(NoFramesError, match=r"no stereo pair within 0\.05 s"):
+            cam.read(0.05)
+    finally:
+        cam.close()
