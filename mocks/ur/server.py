@@ -48,7 +48,7 @@ class ControllerSettings:
     cycle_hz: float = 500.0
     version: tuple[int, int, int, int] = (5, 15, 0, 0)
     serial_number: str = "20235500001"
-    initial_pose: tuple[float, ...] = (0.4, 0.0, 0.3, 0.0, 3.14159265, 0.0)
+    initial_pose: tuple[float, ...] = (0.4, 0.0, 0.3, 3.14159265, 0.0, 0.0)  # tool down
     limits: ArmLimits = field(default_factory=ArmLimits)
     script_start_delay_s: float = 0.05
 
