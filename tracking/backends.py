@@ -1,7 +1,8 @@
 """Build 2D tracking backends by name: "classical" (OpenCV), "cotracker3", or "auto".
 
-CoTracker3 is imported only when asked for (torch is heavy); "auto" uses it when it can be
-built and falls back to the classical backend otherwise, saying so in the log.
+CoTracker3 is imported only when asked for (torch is heavy); "auto" uses it when a CUDA device
+is present and its weights load, and falls back to the classical backend otherwise, saying so
+in the log (CoTracker3 on a CPU is far from real time).
 """
 
 from __future__ import annotations
@@ -37,6 +38,16 @@ def _cotracker(factory: str, options: dict[str, Any]) -> Any:
         raise BackendUnavailableError(f"the cotracker3 backend cannot be built: {err}") from err
 
 
+def _auto_cotracker(factory: str, options: dict[str, Any]) -> Any:
+    try:
+        import torch
+    except ImportError as err:
+        raise BackendUnavailableError(f"torch is not installed: {err}") from err
+    if not torch.cuda.is_available():
+        raise BackendUnavailableError("no CUDA device for cotracker3")
+    return _cotracker(factory, options)
+
+
 def _check(name: str) -> None:
     if name not in BACKENDS:
         raise ValueError(f"unknown tracking backend {name!r}; choose one of {', '.join(BACKENDS)}")
@@ -47,11 +58,11 @@ def make_point_tracker(name: str = "classical", **options: Any) -> PointTracker:
     _check(name)
     if name == "classical":
         return LKTracker(**options)
-    try:
+    if name == "cotracker3":
         return _cotracker("make_point_tracker", options)
+    try:
+        return _auto_cotracker("make_point_tracker", options)
     except BackendUnavailableError as err:
-        if name == "cotracker3":
-            raise
         log.info("auto backend: using classical point tracker (%s)", err)
         return LKTracker()
 
@@ -61,10 +72,10 @@ def make_stereo_matcher(name: str = "classical", **options: Any) -> StereoMatche
     _check(name)
     if name == "classical":
         return EpipolarMatcher(**options)
-    try:
+    if name == "cotracker3":
         return _cotracker("make_stereo_matcher", options)
+    try:
+        return _auto_cotracker("make_stereo_matcher", options)
     except BackendUnavailableError as err:
-        if name == "cotracker3":
-            raise
         log.info("auto backend: using classical stereo matcher (%s)", err)
         return EpipolarMatcher()

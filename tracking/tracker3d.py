@@ -14,18 +14,40 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field, replace
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from protocol.records import StereoFrame, TrackSample
 from tracking.bands import BandRectifier, clip_box
 from tracking.geometry import StereoGeometry
-from tracking.interfaces import PointTracker, StereoMatcher, TrackResult, check_pair, check_points
+from tracking.interfaces import (
+    PointTracker,
+    StereoMatcher,
+    StereoResult,
+    TrackResult,
+    check_pair,
+    check_points,
+)
 from tracking.outliers import OutlierRules, select_inliers
 from tracking.queries import centre_template, grid_points
 from tracking.smoothing import FixedLagSmoother
 
 log = logging.getLogger(__name__)
+
+
+@runtime_checkable
+class RangedStereoMatcher(Protocol):
+    """A stereo matcher that can search a disparity interval per point (the classical one)."""
+
+    def match_in_range(
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        points_xy: np.ndarray,
+        min_disparity_px: np.ndarray,
+        max_disparity_px: np.ndarray,
+    ) -> StereoResult: ...
 
 
 @dataclass(frozen=True)
@@ -51,8 +73,10 @@ class Tracker3D:
     """Tracks query points through raw stereo frames and emits one TrackSample per frame.
 
     Windowed temporal trackers return results late; frames are kept until their results arrive.
-    `depth_range_mm` bounds the stereo search; `smoothing_half_window` > 0 adds a fixed-lag
-    smoother whose delay shows in `latency_s["total_s"]`.
+    `depth_range_mm` bounds the stereo search; after the first frame a matcher that takes
+    per-point ranges searches +-`disparity_prior_px` around each point's last inlier disparity
+    (3x that around the ensemble median for points without one). `smoothing_half_window` > 0
+    adds a fixed-lag smoother whose delay shows in `latency_s["total_s"]`.
     """
 
     geometry: StereoGeometry
@@ -61,6 +85,7 @@ class Tracker3D:
     rules: OutlierRules = field(default_factory=OutlierRules)
     depth_range_mm: tuple[float, float] = (40.0, 400.0)
     patch_margin_px: int = 24
+    disparity_prior_px: float = 12.0
     smoothing_half_window: int = 0
     last_points: PointEstimates | None = field(default=None, init=False)
     _bands: BandRectifier = field(init=False, repr=False)
@@ -70,6 +95,7 @@ class Tracker3D:
     _centre_mm: np.ndarray | None = field(default=None, init=False, repr=False)
     _smoother: FixedLagSmoother | None = field(default=None, init=False, repr=False)
     _arrivals: dict[int, float] = field(default_factory=dict, init=False, repr=False)
+    _last_disp: np.ndarray | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self._bands = BandRectifier(self.geometry)
@@ -90,6 +116,7 @@ class Tracker3D:
             points_xy = grid_points(centre_template(frame.left.shape), 3)
         pts = check_points(points_xy, frame.left.shape, "query points")
         self._ref_mm = np.full((len(pts), 3), np.nan)
+        self._last_disp = None
         self._centre_mm = None
         self._pending.clear()
         self._arrivals.clear()
@@ -164,17 +191,21 @@ class Tracker3D:
         score = np.zeros(n)
         t1 = t2 = t0
         if np.any(ok):
-            d_lo, d_hi = self._disparity_range_px
-            m = self.patch_margin_px
             sel = left_rect[ok]
+            d_lo, d_hi = (r[ok] for r in self._search_ranges(n))
+            m = self.patch_margin_px
             box = clip_box(
-                sel[:, 0].min() - d_hi - m, sel[:, 1].min() - m,
-                sel[:, 0].max() + m, sel[:, 1].max() + m, (w, h),
+                (sel[:, 0] - d_hi).min() - m, sel[:, 1].min() - m,
+                sel[:, 0].max() + (d_hi - d_lo).max() + m, sel[:, 1].max() + m, (w, h),
             )  # fmt: skip
             left_band = self._bands.rectify(frame.left, "left", box)
             right_band = self._bands.rectify(frame.right, "right", box)
             t1 = time.perf_counter()
-            stereo = self.matcher.match(left_band, right_band, sel - box.origin)
+            local = sel - box.origin
+            if isinstance(self.matcher, RangedStereoMatcher):
+                stereo = self.matcher.match_in_range(left_band, right_band, local, d_lo, d_hi)
+            else:
+                stereo = self.matcher.match(left_band, right_band, local)
             t2 = time.perf_counter()
             right_rect[ok] = stereo.points_right_xy + box.origin
             score[ok] = stereo.score
@@ -186,6 +217,7 @@ class Tracker3D:
             ok &= (disparity >= d_lo) & (disparity <= d_hi)
         points_mm[~ok] = np.nan
         position, inliers = self._fuse(points_mm, ok, score, left_rect, right_rect)
+        self._last_disp = np.where(inliers, disparity, np.nan)
         t3 = time.perf_counter()
         self.last_points = PointEstimates(frame.meta.seq, left_rect, right_rect, points_mm, inliers)
         latency = {
@@ -204,6 +236,19 @@ class Tracker3D:
             n_points=n,
             latency_s=latency,
         )
+
+    def _search_ranges(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Per-point disparity interval: the prior from the last frame, else the full range."""
+        lo, hi = self._disparity_range_px
+        d_lo, d_hi = np.full(n, lo), np.full(n, hi)
+        last = self._last_disp
+        if last is None or not np.any(np.isfinite(last)):
+            return d_lo, d_hi
+        delta = self.disparity_prior_px
+        known = np.isfinite(last)
+        centre = np.where(known, last, np.nanmedian(last))
+        half = np.where(known, delta, 3.0 * delta)
+        return np.maximum(centre - half, lo), np.minimum(centre + half, hi)
 
     def _fuse(
         self,

@@ -43,7 +43,7 @@ class EpipolarMatcher:
     patch_radius: int = 5
     min_disparity_px: float = 0.0
     max_disparity_px: float | None = None
-    shifted_windows: bool = True
+    shifted_windows: bool = False
     lr_tolerance_px: float = 1.0
     min_score: float = 0.3
     refine_lk: bool = True
@@ -52,8 +52,25 @@ class EpipolarMatcher:
 
     def match(self, left: np.ndarray, right: np.ndarray, points_xy: np.ndarray) -> StereoResult:
         """Match `points_xy` (left rectified pixels) into the right image."""
+        n = len(np.asarray(points_xy).reshape(-1, 2))
+        hi = np.inf if self.max_disparity_px is None else self.max_disparity_px
+        return self.match_in_range(
+            left, right, points_xy, np.full(n, self.min_disparity_px), np.full(n, hi)
+        )
+
+    def match_in_range(
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        points_xy: np.ndarray,
+        min_disparity_px: np.ndarray,
+        max_disparity_px: np.ndarray,
+    ) -> StereoResult:
+        """`match` with a disparity interval per point (a prior from the previous frame)."""
         check_pair(left, right)
         pts = check_points(points_xy, left.shape, "left points")
+        d_min = np.broadcast_to(np.asarray(min_disparity_px, dtype=np.float64), len(pts))
+        d_max = np.broadcast_to(np.asarray(max_disparity_px, dtype=np.float64), len(pts))
         left8, right8 = to_grey(left), to_grey(right)
         left32, right32 = left8.astype(np.float32), right8.astype(np.float32)
         width = left8.shape[1]
@@ -64,10 +81,8 @@ class EpipolarMatcher:
         valid = np.zeros(n, dtype=bool)
         used = np.zeros((n, 2))
         for i, (x, y) in enumerate(pts):
-            d_hi = x if self.max_disparity_px is None else min(self.max_disparity_px, x)
-            peak = self._search(
-                left32, right32, x, y, x - d_hi, d_hi - self.min_disparity_px, offsets
-            )
+            d_hi = min(d_max[i], x)
+            peak = self._search(left32, right32, x, y, x - d_hi, d_hi - d_min[i], offsets)
             if peak is None:
                 continue
             out[i] = (peak.x, y)
@@ -77,12 +92,10 @@ class EpipolarMatcher:
         if self.refine_lk and np.any(valid):
             out[valid] = self._refine(left8, right8, pts[valid], out[valid], used[valid])
         for i in np.flatnonzero(valid):
-            d_hi = width - 1 - out[i, 0]
-            if self.max_disparity_px is not None:
-                d_hi = min(d_hi, self.max_disparity_px)
-            x_lo = out[i, 0] + self.min_disparity_px
+            d_hi = min(d_max[i], width - 1 - out[i, 0])
+            x_lo = out[i, 0] + d_min[i]
             back = self._search(
-                right32, left32, out[i, 0], out[i, 1], x_lo, d_hi - self.min_disparity_px, offsets
+                right32, left32, out[i, 0], out[i, 1], x_lo, d_hi - d_min[i], offsets
             )
             valid[i] = back is not None and abs(back.x - pts[i, 0]) <= self.lr_tolerance_px
         return StereoResult(points_right_xy=out, score=score, valid=valid)
