@@ -82,6 +82,8 @@ class MockStereoCamera:
         t_left = base + self._rng.uniform(-f.jitter_s, f.jitter_s)
         t_right = base + f.skew_s + self._rng.uniform(-f.jitter_s, f.jitter_s)
         pose_at = self._pose_source.actual_pose_at
+        if not self.simulated:  # the scene is only known once it has happened
+            time.sleep(max(max(t_left, t_right) - time.monotonic(), 0.0))
         if t_left == t_right:
             left, right = self._renderer.render(pose_at, t_left)
         else:

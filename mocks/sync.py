@@ -44,7 +44,8 @@ class MockSyncBox:
         self.split_next = False
         self.silent = False
         self.armed = False
-        self.edges_host_s: list[tuple[float, int]] = []
+        self.edges_host_s: list[tuple[float, int]] = []  # edges reported so far
+        self.led_timeline: list[tuple[float, int]] = []  # what the LED does, as commanded
         self._schedule: list[tuple[float, int]] = []
         self._box_seq = 0
         self._lock = threading.Lock()
@@ -88,7 +89,7 @@ class MockSyncBox:
     def led_state_at(self, t_host_s: float) -> int:
         """Whether the LED was lit at a host time (for a renderer that draws it)."""
         state = 0
-        for t, v in self.edges_host_s:
+        for t, v in self.led_timeline:
             if t > t_host_s:
                 break
             state = v
@@ -103,7 +104,11 @@ class MockSyncBox:
                 schedule.append((t0 + k * slot_ms / 1000.0, int(v)))
                 last = v
         schedule.append((t0 + n_slots * slot_ms / 1000.0, 0))
-        self._schedule = schedule
+        self._set_led(schedule)
+
+    def _set_led(self, schedule: list[tuple[float, int]]) -> None:
+        self._schedule = list(schedule)
+        self.led_timeline = [e for e in self.led_timeline if e[0] < schedule[0][0]] + schedule
 
     # ---- I/O --------------------------------------------------------------------------------
     def _send(self, kind: str, *fields: object) -> None:
@@ -143,10 +148,10 @@ class MockSyncBox:
             if mode == "PRBS" and len(args) == 4:
                 self._start_prbs(float(args[1]), int(args[2]), int(args[3]))
             elif mode in ("ON", "OFF"):
-                self._schedule = [(time.monotonic(), int(mode == "ON"))]
+                self._set_led([(time.monotonic(), int(mode == "ON"))])
             elif mode == "PULSE" and len(args) == 2:
                 now = time.monotonic()
-                self._schedule = [(now, 1), (now + float(args[1]) / 1000.0, 0)]
+                self._set_led([(now, 1), (now + float(args[1]) / 1000.0, 0)])
             else:
                 self._send("ERR", h, 2, f"bad LED mode {mode}")
                 return

@@ -114,3 +114,56 @@ def test_disconnect_then_replug_recovers(box):
         assert len(dev.stats.gaps) == 1
     finally:
         dev.close()
+
+
+class LedRenderer:
+    """Draws the sync box's LED (lit or dark) in a corner of both views."""
+
+    def __init__(self, box: MockSyncBox) -> None:
+        self.box = box
+
+    def render(self, pose_at, t_s):
+        value = 230 if self.box.led_state_at(t_s) else 20
+        image = np.full((48, 64, 3), 60, np.uint8)
+        image[:8, :8] = value
+        return image, image.copy()
+
+
+class Still:
+    def actual_pose_at(self, t_s):
+        from protocol.pose import Pose
+
+        return Pose((0.0, 0.0, 0.0))
+
+
+@pytest.mark.slow
+def test_led_method_end_to_end_recovers_capture_latency(box):
+    from drivers.cameras import iter_frames
+    from lab.latency import led_latency
+    from mocks.cameras import CameraFaults, MockStereoCamera
+
+    dev = SyncBox(str(box.link_path), sync_rounds=10)
+    try:
+        dev.arm()
+        dev.led("PRBS", 70, 40, 11)  # 2.8 s of pseudo-random flashes
+        cam = MockStereoCamera(
+            LedRenderer(box), Still(), fps=30, faults=CameraFaults(latency_s=0.055)
+        )
+        frames = list(iter_frames(cam, count=95))
+        edges = []
+        while True:
+            try:
+                edges.append(dev.next_event(0.3))
+            except SyncBoxError:
+                break
+    finally:
+        dev.close()
+    t_frames = np.array([f.meta.t_left_s for f in frames])
+    brightness = np.array([f.left[:8, :8].mean() for f in frames])
+    led = [e for e in edges if e.source == "LED"]
+    assert len(led) >= 10
+    est = led_latency(
+        t_frames, brightness, np.array([e.t_host_s for e in led]), np.array([e.value for e in led])
+    )
+    assert abs(est.lag_s - 0.055) < 1 / 30
+    assert abs(est.lag_s - 0.055) < 0.012
