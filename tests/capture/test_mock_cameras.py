@@ -87,3 +87,14 @@ def test_real_time_mode_paces_frames(xyz_trajectory):
     assert frames[-1].meta.t_left_s <= now + 1e-3  # never delivered before its timestamp
     dt = np.diff([f.meta.t_left_s for f in frames])
     assert np.allclose(dt, 0.02, atol=1e-6)
+
+
+def test_slow_reader_loses_frames_like_a_full_grabber_queue(xyz_trajectory):
+    import time
+
+    cam = MockStereoCamera(BlobRenderer(), TrajectoryPoseSource(xyz_trajectory), fps=50)
+    first = cam.read()
+    time.sleep(0.4)
+    later = cam.read()
+    assert later.meta.left_seq - first.meta.left_seq > 10  # ~20 periods passed, 4 were buffered
+    assert cam.stats().gap_drops_left > 10
