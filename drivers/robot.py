@@ -24,11 +24,11 @@ class RobotError(RuntimeError):
     """Anything that keeps the robot from doing what was asked."""
 
 
-class ConnectionFailed(RobotError):
+class ConnectionFailed(RobotError):  # noqa: N818 (reads better at the raise site)
     """The controller cannot be reached or refused the login."""
 
 
-class RobotNotReady(RobotError):
+class RobotNotReady(RobotError):  # noqa: N818
     """The controller is reachable but not in a state that allows motion (motors off, manual...)."""
 
 
@@ -106,7 +106,9 @@ class StreamLog:
     def command(self, t_host_s: float, position_mm: np.ndarray) -> None:
         """Record one setpoint sent to the robot, stamped with the feedback time it answers."""
         self.command_t_s.append(t_host_s)
-        self.command_mm.append((float(position_mm[0]), float(position_mm[1]), float(position_mm[2])))
+        self.command_mm.append(
+            (float(position_mm[0]), float(position_mm[1]), float(position_mm[2]))
+        )
 
     def event(self, t_host_s: float, kind: str, detail: str = "") -> None:
         """Record something that happened (start, end, fault)."""

@@ -18,7 +18,7 @@ from protocol.rig import SafetyLimits
 _ACCEL_TOLERANCE = 1.05
 
 
-class SafetyViolation(RobotError):
+class SafetyViolation(RobotError):  # noqa: N818
     """A target, path or setpoint breaks the rig's safety limits; nothing was sent."""
 
 
@@ -64,7 +64,14 @@ class MotionGuard:
         if not np.all(np.isfinite(p)) or np.any(np.diff(t) <= 0):
             raise SafetyViolation("path has non-finite positions or non-increasing times")
         if not self.limits.contains(p):
-            worst = int(np.argmax(np.any((p < self.limits.workspace_min_mm) | (p > self.limits.workspace_max_mm), axis=1)))
+            worst = int(
+                np.argmax(
+                    np.any(
+                        (p < self.limits.workspace_min_mm) | (p > self.limits.workspace_max_mm),
+                        axis=1,
+                    )
+                )
+            )
             raise SafetyViolation(
                 f"path leaves the workspace at t={t[worst]:.3f} s, position "
                 f"{tuple(round(float(v), 2) for v in p[worst])} mm"

@@ -45,7 +45,9 @@ class AbbRobot:
     ):
         self.config = config
         self.guard = MotionGuard(limits)
-        self._egm_bind_host = egm_bind_host if egm_bind_host is not None else _bind_host_for(config.host)
+        self._egm_bind_host = (
+            egm_bind_host if egm_bind_host is not None else _bind_host_for(config.host)
+        )
         self._egm_timeout_s = egm_timeout_s
         self._rws: RwsClient | None = None
         self._egm: EgmClient | None = None
@@ -222,7 +224,9 @@ class AbbRobot:
     ) -> None:
         first = egm.receive(self.config.connect_timeout_s)
         if first is None:
-            log_.abort(time.monotonic(), "no EGM data from the robot: check the UDPUC device and port")
+            log_.abort(
+                time.monotonic(), "no EGM data from the robot: check the UDPUC device and port"
+            )
             return
         t0 = first.t_host_s + PREROLL_S
         log_.t_start_s = t0

@@ -34,7 +34,9 @@ class EgmFeedback:
     motors_on: bool
     guiding: bool  # MCI running (EGMRunPose/Joint active)
     converged: bool
-    clock_latency_s: float  # host UNIX time minus feedBack.time (meaningful only with synced clocks)
+    clock_latency_s: (
+        float  # host UNIX time minus feedBack.time (meaningful only with synced clocks)
+    )
 
 
 class EgmClient:
@@ -137,7 +139,9 @@ class EgmClient:
             float(v) for v in pose.quat_wxyz
         )
         if velocity_mm_s is not None:
-            msg.speedRef.cartesians.value.extend([*(float(v) for v in velocity_mm_s), 0.0, 0.0, 0.0])
+            msg.speedRef.cartesians.value.extend(
+                [*(float(v) for v in velocity_mm_s), 0.0, 0.0, 0.0]
+            )
         try:
             self._sock.sendto(msg.SerializeToString(), self._robot_addr)
         except OSError as err:

@@ -28,7 +28,12 @@ _ENUMS: dict[str, list[tuple[str, int]]] = {
         ("MSGTYPE_PATH_CORRECTION", 4),
     ],
     "MotorStateType": [("MOTORS_UNDEFINED", 0), ("MOTORS_ON", 1), ("MOTORS_OFF", 2)],
-    "MCIStateType": [("MCI_UNDEFINED", 0), ("MCI_ERROR", 1), ("MCI_STOPPED", 2), ("MCI_RUNNING", 3)],
+    "MCIStateType": [
+        ("MCI_UNDEFINED", 0),
+        ("MCI_ERROR", 1),
+        ("MCI_STOPPED", 2),
+        ("MCI_RUNNING", 3),
+    ],
     "RapidCtrlExecStateType": [("RAPID_UNDEFINED", 0), ("RAPID_STOPPED", 1), ("RAPID_RUNNING", 2)],
 }
 # Which message nests which enum (as in ABB's file).
@@ -87,7 +92,10 @@ _MESSAGES: dict[str, list[tuple]] = {
     ],
     "EgmTestSignals": [(_REP, "double", "signals", 1)],
     "EgmMeasuredForce": [(_OPT, "bool", "fcActive", 1), (_REP, "double", "force", 2)],
-    "EgmCollisionInfo": [(_OPT, "bool", "collsionTriggered", 1), (_REP, "double", "collDetQuota", 2)],
+    "EgmCollisionInfo": [
+        (_OPT, "bool", "collsionTriggered", 1),
+        (_REP, "double", "collDetQuota", 2),
+    ],
     "EgmRAPIDdata": [(_OPT, "bool", "digVal", 1), (_REP, "double", "dnum", 2)],
     "EgmRobot": [
         (_OPT, "EgmHeader", "header", 1),

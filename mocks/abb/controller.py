@@ -28,7 +28,15 @@ from protocol.pose import Pose
 
 log = logging.getLogger(__name__)
 
-CTRL_STATES = ("init", "motoroff", "motoron", "guardstop", "emergencystop", "emergencystopreset", "sysfail")
+CTRL_STATES = (
+    "init",
+    "motoroff",
+    "motoron",
+    "guardstop",
+    "emergencystop",
+    "emergencystopreset",
+    "sysfail",
+)
 OP_MODES = ("INIT", "AUTO_CH", "MANF_CH", "MANR", "MANF", "AUTO", "UNDEF")
 # Start pose: tool0 at (400, 0, 300) mm pointing down.
 Q0_DEG = (0.0, 29.0253, 13.8299, 0.0, 47.1448, 0.0)
@@ -136,7 +144,10 @@ class MockIrc5:
         self.ctrlstate = state
         if state == "motoroff":
             self.stop_execution("motors off")
-        self._server.publish("/rw/panel/ctrlstate", event_li("pnl-ctrlstate-ev", "/rw/panel/ctrlstate", {"ctrlstate": state}))
+        self._server.publish(
+            "/rw/panel/ctrlstate",
+            event_li("pnl-ctrlstate-ev", "/rw/panel/ctrlstate", {"ctrlstate": state}),
+        )
 
     def set_opmode(self, mode: str) -> None:
         """Turn the key: AUTO, MANR, MANF (leaving AUTO stops RAPID, as the real controller does)."""
@@ -145,7 +156,9 @@ class MockIrc5:
         self.opmode = mode
         if mode != "AUTO":
             self.stop_execution("operating mode changed")
-        self._server.publish("/rw/panel/opmode", event_li("pnl-opmode-ev", "/rw/panel/opmode", {"opmode": mode}))
+        self._server.publish(
+            "/rw/panel/opmode", event_li("pnl-opmode-ev", "/rw/panel/opmode", {"opmode": mode})
+        )
 
     # --- RAPID execution --------------------------------------------------------------------------
     def start_execution(self, cycle: str = "asis") -> None:
@@ -214,7 +227,12 @@ class MockIrc5:
     def symbol_items(self) -> list[dict[str, str]]:
         """search-symbols result: the module's PERS data."""
         return [
-            {"_type": "rap-symproppers-li", "_title": f"RAPID/{self.task}/{MODULE}/{n}", "name": n, "symtyp": "per"}
+            {
+                "_type": "rap-symproppers-li",
+                "_title": f"RAPID/{self.task}/{MODULE}/{n}",
+                "name": n,
+                "symtyp": "per",
+            }
             for n in self.variables
         ]
 
@@ -245,13 +263,17 @@ class MockIrc5:
         """Append an event-log entry (domain 0) and publish it."""
         with self._lock:
             seq = len(self._elog) + 1
-            self._elog.append({"seq": seq, "code": code, "title": title, "desc": desc, "tstamp": unix_stamp()})
+            self._elog.append(
+                {"seq": seq, "code": code, "title": title, "desc": desc, "tstamp": unix_stamp()}
+            )
         self._server_publish_elog(seq)
 
     def _server_publish_elog(self, seq: int) -> None:
         server = getattr(self, "_server", None)
         if server is not None:
-            server.publish("/rw/elog/0", event_li("elog-message-ev", f"/rw/elog/0/{seq}", {"seqnum": str(seq)}))
+            server.publish(
+                "/rw/elog/0", event_li("elog-message-ev", f"/rw/elog/0/{seq}", {"seqnum": str(seq)})
+            )
 
     @property
     def elog_codes(self) -> list[int]:
@@ -261,19 +283,36 @@ class MockIrc5:
 
     # --- RWS JSON items --------------------------------------------------------------------------
     def execution_item(self) -> dict[str, str]:
-        return {"_type": "rap-execution", "_title": "execution", "ctrlexecstate": self.exec_state, "cycle": self.cycle}
+        return {
+            "_type": "rap-execution",
+            "_title": "execution",
+            "ctrlexecstate": self.exec_state,
+            "cycle": self.cycle,
+        }
 
     def task_item(self) -> dict[str, str]:
         return {
-            "_type": "rap-task-li", "_title": self.task, "name": self.task, "type": "normal",
-            "taskstate": "started", "excstate": "started" if self.exec_state == "running" else "ready",
-            "active": "On", "motiontask": "TRUE",
+            "_type": "rap-task-li",
+            "_title": self.task,
+            "name": self.task,
+            "type": "normal",
+            "taskstate": "started",
+            "excstate": "started" if self.exec_state == "running" else "ready",
+            "active": "On",
+            "motiontask": "TRUE",
         }
 
     def signal_item(self, key: tuple[str, str, str]) -> dict[str, str]:
         self.get_signal(key)
         sig = self.signals[key]
-        return {"_type": "ios-signal", "_title": "/".join(key), "name": key[2], "type": sig.kind, "lvalue": self._signal_text(sig), "lstate": "not simulated"}
+        return {
+            "_type": "ios-signal",
+            "_title": "/".join(key),
+            "name": key[2],
+            "type": sig.kind,
+            "lvalue": self._signal_text(sig),
+            "lstate": "not simulated",
+        }
 
     def jointtarget_item(self) -> dict[str, str]:
         q = np.rad2deg(self.motion.joints_rad)
@@ -300,9 +339,17 @@ class MockIrc5:
             entries = list(reversed(self._elog)) if domain == 0 else []
         return [
             {
-                "_type": "elog-message-li", "_title": f"/rw/elog/{domain}/{e['seq']}",
-                "msgtype": "1", "code": str(e["code"]), "tstamp": e["tstamp"], "title": e["title"],
-                "desc": e["desc"], "conseqs": "", "causes": "", "actions": "", "argc": "0",
+                "_type": "elog-message-li",
+                "_title": f"/rw/elog/{domain}/{e['seq']}",
+                "msgtype": "1",
+                "code": str(e["code"]),
+                "tstamp": e["tstamp"],
+                "title": e["title"],
+                "desc": e["desc"],
+                "conseqs": "",
+                "causes": "",
+                "actions": "",
+                "argc": "0",
             }
             for e in entries
         ]

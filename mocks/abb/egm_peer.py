@@ -7,6 +7,7 @@ applied on the way out; sequence numbers keep counting across dropped datagrams,
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import logging
 import random
@@ -64,24 +65,22 @@ class _DelayedSender(threading.Thread):
     def run(self) -> None:
         while True:
             with self._cv:
-                while not self._closed and (
-                    not self._heap or self._heap[0][0] > time.monotonic()
-                ):
+                while not self._closed and (not self._heap or self._heap[0][0] > time.monotonic()):
                     timeout = self._heap[0][0] - time.monotonic() if self._heap else None
                     self._cv.wait(timeout)
                 if self._closed:
                     return
                 _, _, data, addr = heapq.heappop(self._heap)
-            try:
+            with contextlib.suppress(OSError):
                 self._sock.sendto(data, addr)
-            except OSError:
-                pass
 
 
 class EgmPeer:
     """Controller side of one EGM channel, driven by the servo tick."""
 
-    def __init__(self, motion: MotionSystem, faults: Faults, seed: int = 0, host: str = "127.0.0.1"):
+    def __init__(
+        self, motion: MotionSystem, faults: Faults, seed: int = 0, host: str = "127.0.0.1"
+    ):
         self._motion = motion
         self._faults = faults
         self._rng = random.Random(seed)
@@ -185,7 +184,10 @@ class EgmPeer:
                     qdot_ref = np.deg2rad(np.asarray(msg.speedRef.joints.joints[:6], dtype=float))
             elif session.mode == "pose" and msg.planned.HasField("cartesian"):
                 c = msg.planned.cartesian
-                pose = Pose((c.pos.x, c.pos.y, c.pos.z), (c.orient.u0, c.orient.u1, c.orient.u2, c.orient.u3))
+                pose = Pose(
+                    (c.pos.x, c.pos.y, c.pos.z),
+                    (c.orient.u0, c.orient.u1, c.orient.u2, c.orient.u3),
+                )
                 q_ref = kin.inverse(pose.matrix(), egm.q_ref_rad)
                 qdot_ref = np.zeros(6)
                 speed = msg.speedRef.cartesians.value if msg.HasField("speedRef") else []
@@ -224,10 +226,8 @@ class EgmPeer:
         if delay > 0:
             self._sender.send_at(now + delay, data, session.remote)
             return
-        try:
+        with contextlib.suppress(OSError):
             self._sock.sendto(data, session.remote)
-        except OSError:
-            pass
 
     def _robot_message(self, now: float):
         q = self._motion.joints_rad

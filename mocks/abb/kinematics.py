@@ -18,12 +18,13 @@ _ORIGINS_MM = np.array(
     [[0, 0, 0], [0, 0, 290], [0, 0, 270], [0, 0, 70], [302, 0, 0], [72, 0, 0]], dtype=float
 )
 _AXES = np.array([[0, 0, 1], [0, 1, 0], [0, 1, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0]], dtype=float)
-_TOOL0 = np.array([[0, 0, 1, 0], [0, 1, 0, 0], [-1, 0, 0, 0], [0, 0, 0, 1]], dtype=float)  # +90 deg y
+_TOOL0 = np.array(
+    [[0, 0, 1, 0], [0, 1, 0, 0], [-1, 0, 0, 0], [0, 0, 0, 1]], dtype=float
+)  # +90 deg y
 
 JOINT_MIN_RAD = np.deg2rad([-165.0, -110.0, -110.0, -160.0, -120.0, -400.0])
 JOINT_MAX_RAD = np.deg2rad([165.0, 110.0, 70.0, 160.0, 120.0, 400.0])
 JOINT_SPEED_MAX_RAD_S = np.deg2rad([250.0, 250.0, 250.0, 320.0, 320.0, 420.0])
-
 
 
 def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:

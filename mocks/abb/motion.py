@@ -23,7 +23,7 @@ from protocol.pose import Pose, matrix_to_rotvec, rotvec_to_matrix
 log = logging.getLogger(__name__)
 
 
-class MotionHalted(RuntimeError):
+class MotionHaltedError(RuntimeError):
     """The motion was stopped before it finished (program stop, motors off, fault)."""
 
 
@@ -32,8 +32,8 @@ class _Plan:
     kind: str  # "linear" | "joint"
     t0_s: float
     duration_s: float
-    start_T: np.ndarray
-    end_T: np.ndarray
+    start_tf: np.ndarray
+    end_tf: np.ndarray
     start_q: np.ndarray
     end_q: np.ndarray
     done: threading.Event
@@ -160,7 +160,7 @@ class MotionSystem:
         q0 = self.joints_rad
         q1 = np.asarray(q_target_rad, dtype=float)
         if np.any(q1 < kin.JOINT_MIN_RAD) or np.any(q1 > kin.JOINT_MAX_RAD):
-            raise MotionHalted("jointtarget outside the joint limits")
+            raise MotionHaltedError("jointtarget outside the joint limits")
         t_joint = float(np.max(np.abs(q1 - q0) / kin.JOINT_SPEED_MAX_RAD_S))
         dist = float(np.linalg.norm(kin.forward(q1)[:3, 3] - kin.forward(q0)[:3, 3]))
         duration = max(t_joint, dist / v_tcp_mm_s, self.period_s)
@@ -171,17 +171,17 @@ class MotionSystem:
         plan = _Plan(kind, time.monotonic(), duration, T0, T1, q0, q1, threading.Event())
         with self._lock:
             if self._plan is not None or self.egm is not None:
-                raise MotionHalted("another motion is active")
+                raise MotionHaltedError("another motion is active")
             self._plan = plan
         plan.done.wait()
         if plan.error:
-            raise MotionHalted(plan.error)
+            raise MotionHaltedError(plan.error)
 
     def egm_begin(self, profile: kin.ServoProfile, max_pos_deviation_deg: float) -> None:
         """Start EGM guidance holding the current position."""
         with self._lock:
             if self._plan is not None:
-                raise MotionHalted("EGM cannot start during a move")
+                raise MotionHaltedError("EGM cannot start during a move")
             q = self._q.copy()
             self.egm = EgmState(
                 kin.EgmServo(profile), q, np.zeros(6), q, np.deg2rad(max_pos_deviation_deg)
@@ -231,9 +231,9 @@ class MotionSystem:
                 self._q = plan.start_q + u * (plan.end_q - plan.start_q)
             else:
                 T = np.eye(4)
-                T[:3, 3] = plan.start_T[:3, 3] + u * (plan.end_T[:3, 3] - plan.start_T[:3, 3])
-                rel = matrix_to_rotvec(plan.end_T[:3, :3] @ plan.start_T[:3, :3].T)
-                T[:3, :3] = rotvec_to_matrix(u * rel) @ plan.start_T[:3, :3]
+                T[:3, 3] = plan.start_tf[:3, 3] + u * (plan.end_tf[:3, 3] - plan.start_tf[:3, 3])
+                rel = matrix_to_rotvec(plan.end_tf[:3, :3] @ plan.start_tf[:3, :3].T)
+                T[:3, :3] = rotvec_to_matrix(u * rel) @ plan.start_tf[:3, :3]
                 self._q = kin.inverse(T, self._q)
         except kin.IkError as err:
             plan.error = str(err)

@@ -17,7 +17,7 @@ import numpy as np
 from drivers.abb import rapid_data as rd
 from mocks.abb import kinematics as kin
 from mocks.abb.egm_peer import EgmSession
-from mocks.abb.motion import MotionHalted
+from mocks.abb.motion import MotionHaltedError
 
 if TYPE_CHECKING:
     from mocks.abb.controller import MockIrc5
@@ -91,7 +91,7 @@ class LabProgram:
                 cmd = int(self._num("st_cmd"))
                 try:
                     self._run(cmd)
-                except (RapidError, MotionHalted, kin.IkError, ValueError) as err:
+                except (RapidError, MotionHaltedError, kin.IkError, ValueError) as err:
                     if self._halt.is_set():
                         return  # stopped mid-instruction: PP stays, nothing is acknowledged
                     self._set("st_error", rd.string(str(err)))
@@ -136,7 +136,7 @@ class LabProgram:
         try:
             while True:
                 if self._halt.is_set():
-                    raise MotionHalted("RAPID execution stopped")
+                    raise MotionHaltedError("RAPID execution stopped")
                 if ctl.get_signal(STOP_EGM) >= 0.5:
                     return
                 if timed_out.is_set():

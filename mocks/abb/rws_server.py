@@ -8,6 +8,7 @@ pushed over a `robapi2_subscription` WebSocket.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
@@ -189,7 +190,7 @@ class _Handler(BaseHTTPRequestHandler):
         except (BrokenPipeError, ConnectionResetError):
             pass
 
-    do_GET = do_POST = do_PUT = do_DELETE = _dispatch
+    do_GET = do_POST = do_PUT = do_DELETE = _dispatch  # noqa: N815 (http.server names)
 
     # --- routes -------------------------------------------------------------------------------
     def _route(self, path: str, query: dict[str, str], cookies) -> None:
@@ -240,7 +241,15 @@ class _Handler(BaseHTTPRequestHandler):
             ok([{"_type": "pnl-opmode", "_title": "opmode", "opmode": ctl.opmode}])
         elif path == "/rw/panel/speedratio":
             if cmd == "GET":
-                ok([{"_type": "pnl-speedratio", "_title": "speedratio", "speedratio": str(ctl.speedratio)}])
+                ok(
+                    [
+                        {
+                            "_type": "pnl-speedratio",
+                            "_title": "speedratio",
+                            "speedratio": str(ctl.speedratio),
+                        }
+                    ]
+                )
             else:
                 ctl.speedratio = int(float(f.get("speed-ratio", "100")))
                 ok()
@@ -271,7 +280,11 @@ class _Handler(BaseHTTPRequestHandler):
             ok([{"_type": "ctrl-env", "_title": "$RAMDISK", "_value": "$TEMP"}])
         elif path.startswith("/fileservice/"):
             prefix = path[len("/fileservice/") :].rstrip("/") + "/"
-            names = [{"_type": "fs-file", "_title": p[len(prefix) :]} for p in ctl.files if p.startswith(prefix)]
+            names = [
+                {"_type": "fs-file", "_title": p[len(prefix) :]}
+                for p in ctl.files
+                if p.startswith(prefix)
+            ]
             ok(names)
         elif m := re.fullmatch(r"/rw/elog/(\d+)/?", path):
             ok(ctl.elog_items(int(m.group(1))))
@@ -314,7 +327,12 @@ class _Handler(BaseHTTPRequestHandler):
             f'<head><title>Subscription</title><base href="http://{host}/"/></head><body>'
             f'<div class="state"><a href="ws://{host}/poll/{n}" rel="self"></a></div></body></html>'
         )
-        self._send(201, body.encode("ascii"), ctype="application/xhtml+xml", headers=[*cookies, ("Location", f"ws://{host}/poll/{n}")])
+        self._send(
+            201,
+            body.encode("ascii"),
+            ctype="application/xhtml+xml",
+            headers=[*cookies, ("Location", f"ws://{host}/poll/{n}")],
+        )
 
     def _websocket(self, path: str) -> None:
         m = re.fullmatch(r"/poll/(\d+)", path)
@@ -326,7 +344,9 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_response(101)
         self.send_header("Upgrade", "websocket")
         self.send_header("Connection", "Upgrade")
-        self.send_header("Sec-WebSocket-Accept", websocket.accept_key(self.headers["Sec-WebSocket-Key"]))
+        self.send_header(
+            "Sec-WebSocket-Accept", websocket.accept_key(self.headers["Sec-WebSocket-Key"])
+        )
         self.send_header("Sec-WebSocket-Protocol", "robapi2_subscription")
         self.end_headers()
         self.wfile.flush()
@@ -348,10 +368,8 @@ class _Handler(BaseHTTPRequestHandler):
                 sock.sendall(websocket.text_frame(page))
             except OSError:
                 break
-        try:
+        with contextlib.suppress(OSError):
             sock.sendall(websocket.close_frame())
-        except OSError:
-            pass
         self.close_connection = True
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import time
 
@@ -113,9 +114,17 @@ def test_event_log_and_speedratio(client):
 
 def test_subscription_delivers_signal_variable_and_execution_events(ctl, client):
     events: queue.Queue = queue.Queue()
-    R, P, T = abb_rws.SubscriptionResourceRequest, abb_rws.SubscriptionResourcePriority, abb_rws.SubscriptionResourceType
+    R, P, T = (
+        abb_rws.SubscriptionResourceRequest,
+        abb_rws.SubscriptionResourcePriority,
+        abb_rws.SubscriptionResourceType,
+    )
     sub = client.subscribe(
-        [R(T.Signal, P.High, "stop_egm"), R(T.PersVar, P.High, "st_ack"), R(T.ExecutionState, P.Medium)],
+        [
+            R(T.Signal, P.High, "stop_egm"),
+            R(T.PersVar, P.High, "st_ack"),
+            R(T.ExecutionState, P.Medium),
+        ],
         events.put,
     )
     try:
@@ -126,10 +135,8 @@ def test_subscription_delivers_signal_variable_and_execution_events(ctl, client)
         got = []
         end = time.monotonic() + 5
         while time.monotonic() < end and len(got) < 3:
-            try:
+            with contextlib.suppress(queue.Empty):
                 got.append(events.get(timeout=0.2))
-            except queue.Empty:
-                pass
         kinds = {type(e).__name__: e for e in got}
         assert kinds["Signal"].name == "stop_egm" and kinds["Signal"].lvalue == "1"
         # the client puts the first path segment (task) in `name` and the last in `task`

@@ -1,0 +1,109 @@
+MODULE StereotapLab
+    ! stereotap lab module for T_ROB1 (IRC5, RobotWare 6.07+ with option 689-1 Externally Guided Motion).
+    ! The PC writes the PERS data below over RWS, sets st_cmd, and waits for st_ack to change.
+    !   st_cmd 1: MoveL st_target, st_speed, fine, tool0 \WObj:=wobj0
+    !   st_cmd 2: MoveAbsJ st_jtarget \NoEOffs, st_speed, fine, tool0
+    !   st_cmd 3: EGM pose session (stream + guidance) until DO stop_egm = 1
+    !   st_cmd 4: EGM joint session until DO stop_egm = 1
+    ! Errors are reported in st_error; st_ack is incremented after every command.
+
+    PERS num st_cmd := 0;
+    PERS num st_ack := 0;
+    PERS string st_error := "";
+    PERS robtarget st_target := [[400,0,300],[0,0,1,0],[0,0,0,0],[9E+09,9E+09,9E+09,9E+09,9E+09,9E+09]];
+    PERS jointtarget st_jtarget := [[0,30,15,0,45,0],[9E+09,9E+09,9E+09,9E+09,9E+09,9E+09]];
+    PERS speeddata st_speed := [100,500,5000,1000];
+    PERS num st_egm_conv_mm := 1;
+    PERS num st_egm_conv_deg := 0.5;
+    PERS num st_egm_maxspeeddev := 1000;
+    PERS num st_egm_rate_ms := 4;
+    PERS num st_egm_timeout_s := 1;
+
+    VAR egmident egm_id;
+    VAR egmstate egm_state;
+    CONST pose corr_frame := [[0,0,0],[1,0,0,0]];
+    CONST pose sensor_frame := [[0,0,0],[1,0,0,0]];
+
+    PROC main()
+        VAR jointtarget here;
+        ! EGM must start from a fine point.
+        here := CJointT();
+        MoveAbsJ here\NoEOffs, v50, fine, tool0;
+        SetDO stop_egm, 0;
+        WHILE TRUE DO
+            WaitUntil st_cmd <> 0 \PollRate:=0.004;
+            st_error := "";
+            TEST st_cmd
+            CASE 1:
+                MoveL st_target, st_speed, fine, tool0 \WObj:=wobj0;
+            CASE 2:
+                MoveAbsJ st_jtarget\NoEOffs, st_speed, fine, tool0;
+            CASE 3:
+                EgmPoseSession;
+            CASE 4:
+                EgmJointSession;
+            DEFAULT:
+                st_error := "unknown command " + NumToStr(st_cmd, 0);
+            ENDTEST
+            st_ack := st_ack + 1;
+            st_cmd := 0;
+        ENDWHILE
+    ERROR
+        st_error := "error " + NumToStr(ERRNO, 0) + " in main";
+        st_ack := st_ack + 1;
+        st_cmd := 0;
+        TRYNEXT;
+    ENDPROC
+
+    PROC EgmPoseSession()
+        EGMReset egm_id;
+        EGMGetId egm_id;
+        egm_state := EGMGetState(egm_id);
+        EGMSetupUC ROB_1, egm_id, "default", "UCdevice" \Pose \CommTimeout:=st_egm_timeout_s;
+        EGMActPose egm_id \StreamStart \Tool:=tool0 \WObj:=wobj0, corr_frame, EGM_FRAME_BASE,
+            sensor_frame, EGM_FRAME_BASE
+            \x:=[-st_egm_conv_mm, st_egm_conv_mm] \y:=[-st_egm_conv_mm, st_egm_conv_mm]
+            \z:=[-st_egm_conv_mm, st_egm_conv_mm] \rx:=[-st_egm_conv_deg, st_egm_conv_deg]
+            \ry:=[-st_egm_conv_deg, st_egm_conv_deg] \rz:=[-st_egm_conv_deg, st_egm_conv_deg]
+            \SampleRate:=st_egm_rate_ms \MaxSpeedDeviation:=st_egm_maxspeeddev;
+        EGMRunPose egm_id, EGM_STOP_HOLD \NoWaitCond \x \y \z \rx \ry \rz \CondTime:=1;
+        WaitDO stop_egm, 1;
+        EGMStop egm_id, EGM_STOP_HOLD;
+        EGMReset egm_id;
+        SetDO stop_egm, 0;
+    ERROR
+        IF ERRNO = ERR_UDPUC_COMM THEN
+            st_error := "41822 No data from the UdpUc device (EGM CommTimeout)";
+        ELSE
+            st_error := "EGM pose session error " + NumToStr(ERRNO, 0);
+        ENDIF
+        EGMReset egm_id;
+        SetDO stop_egm, 0;
+        RETURN;
+    ENDPROC
+
+    PROC EgmJointSession()
+        EGMReset egm_id;
+        EGMGetId egm_id;
+        EGMSetupUC ROB_1, egm_id, "default", "UCdevice" \Joint \CommTimeout:=st_egm_timeout_s;
+        EGMActJoint egm_id \StreamStart \Tool:=tool0 \WObj:=wobj0
+            \J1:=[-st_egm_conv_deg, st_egm_conv_deg] \J2:=[-st_egm_conv_deg, st_egm_conv_deg]
+            \J3:=[-st_egm_conv_deg, st_egm_conv_deg] \J4:=[-st_egm_conv_deg, st_egm_conv_deg]
+            \J5:=[-st_egm_conv_deg, st_egm_conv_deg] \J6:=[-st_egm_conv_deg, st_egm_conv_deg]
+            \SampleRate:=st_egm_rate_ms \MaxSpeedDeviation:=st_egm_maxspeeddev;
+        EGMRunJoint egm_id, EGM_STOP_HOLD \NoWaitCond \J1 \J2 \J3 \J4 \J5 \J6 \CondTime:=1;
+        WaitDO stop_egm, 1;
+        EGMStop egm_id, EGM_STOP_HOLD;
+        EGMReset egm_id;
+        SetDO stop_egm, 0;
+    ERROR
+        IF ERRNO = ERR_UDPUC_COMM THEN
+            st_error := "41822 No data from the UdpUc device (EGM CommTimeout)";
+        ELSE
+            st_error := "EGM joint session error " + NumToStr(ERRNO, 0);
+        ENDIF
+        EGMReset egm_id;
+        SetDO stop_egm, 0;
+        RETURN;
+    ENDPROC
+ENDMODULE

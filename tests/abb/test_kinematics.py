@@ -1,0 +1,71 @@
+"""IRB-120 kinematics and the EGM servo law of the mock."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocks.abb import kinematics as kin
+
+
+def test_zero_pose_matches_the_published_geometry():
+    pose = kin.forward_pose(np.zeros(6))
+    np.testing.assert_allclose(pose.position_mm, [374.0, 0.0, 630.0], atol=1e-9)
+    np.testing.assert_allclose(pose.quat_wxyz, [np.sqrt(0.5), 0, np.sqrt(0.5), 0], atol=1e-9)
+
+
+def test_joint2_rotates_the_arm_forward():
+    p = kin.forward(np.deg2rad([0, 90, 0, 0, 0, 0]))[:3, 3]
+    # shoulder at z=290; the rest of the arm (270+70 up, 374 out) tips forward by 90 deg
+    np.testing.assert_allclose(p, [340.0, 0.0, 290.0 - 374.0], atol=1e-9)
+
+
+def test_inverse_round_trips_random_reachable_poses():
+    rng = np.random.default_rng(1)
+    seed = np.deg2rad([0, 29, 14, 0, 47, 0])
+    for _ in range(20):
+        q = seed + rng.uniform(-0.3, 0.3, 6)
+        T = kin.forward(q)
+        q_ik = kin.inverse(T, seed)
+        np.testing.assert_allclose(kin.forward(q_ik), T, atol=1e-4)
+
+
+def test_inverse_rejects_an_unreachable_pose():
+    T = kin.forward(np.zeros(6))
+    T[:3, 3] = [2000.0, 0.0, 300.0]
+    with pytest.raises(kin.IkError):
+        kin.inverse(T, np.zeros(6))
+
+
+def test_jacobian_matches_finite_differences():
+    q = np.deg2rad([10, 20, -10, 30, 40, 50])
+    J, T = kin.jacobian(q)
+    for i in range(6):
+        dq = np.zeros(6)
+        dq[i] = 1e-6
+        dp = (kin.forward(q + dq)[:3, 3] - T[:3, 3]) / 1e-6
+        np.testing.assert_allclose(J[:3, i], dp, atol=1e-3)
+
+
+def test_servo_converges_and_respects_speed_limits():
+    servo = kin.EgmServo(kin.ServoProfile(kp=5.0, lp_bandwidth_hz=20.0, ramp_time_s=0.5))
+    q, ref = np.zeros(6), np.deg2rad([10, -5, 5, 20, -10, 30])
+    peak = 0.0
+    for _ in range(1000):  # 4 s
+        q = servo.step(q, ref, np.zeros(6), 0.004)
+        peak = max(peak, float(np.max(np.abs(servo.qdot_rad_s) / kin.JOINT_SPEED_MAX_RAD_S)))
+    np.testing.assert_allclose(np.rad2deg(q), np.rad2deg(ref), atol=0.01)
+    assert peak <= 1.0 + 1e-9
+
+
+def test_servo_feed_forward_removes_the_tracking_lag():
+    def lag(with_ff: bool) -> float:
+        servo = kin.EgmServo(kin.ServoProfile(ramp_time_s=0.004))
+        q, speed = np.zeros(6), np.deg2rad([10, 0, 0, 0, 0, 0])
+        for k in range(500):
+            ref = speed * k * 0.004
+            q = servo.step(q, ref, speed if with_ff else np.zeros(6), 0.004)
+        return float(np.rad2deg(ref[0] - q[0]))
+
+    assert lag(False) == pytest.approx(10.0 / 5.0, rel=0.05)  # v / Kp
+    assert abs(lag(True)) < 0.05

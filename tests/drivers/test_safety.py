@@ -1,0 +1,80 @@
+"""The motion guard: workspace, speed, acceleration and start-point checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drivers.safety import MotionGuard, SafetyViolation
+from protocol.pose import Pose
+from protocol.rig import SafetyLimits
+from protocol.trajectory import TrajectorySpec, generate_trajectory
+
+LIMITS = SafetyLimits(max_speed_mm_s=100.0, max_accel_mm_s2=1000.0)
+
+
+@pytest.fixture
+def guard() -> MotionGuard:
+    return MotionGuard(LIMITS)
+
+
+def test_targets_inside_pass_outside_fail(guard):
+    guard.check_target(Pose((400.0, 0.0, 300.0)))
+    with pytest.raises(SafetyViolation, match="outside the workspace"):
+        guard.check_target(Pose((400.0, 0.0, 600.0)))
+    with pytest.raises(SafetyViolation, match="not finite"):
+        guard.check_target(Pose((np.nan, 0.0, 300.0)))
+
+
+def test_move_speed_limits(guard):
+    a, b = Pose((400.0, 0.0, 300.0)), Pose((420.0, 0.0, 300.0))
+    guard.check_move(a, b, 100.0)
+    for bad in (0.0, -5.0, 100.1):
+        with pytest.raises(SafetyViolation, match="speed"):
+            guard.check_move(a, b, bad)
+
+
+def test_generated_trajectory_within_limits_passes(guard):
+    traj = generate_trajectory(
+        TrajectorySpec(
+            stage="xyz",
+            speed_mm_s=80.0,
+            duration_s=5.0,
+            centre_mm=(400, 0, 300),
+            max_accel_mm_s2=1000.0,
+        )
+    )
+    guard.check_path(traj.t_s, traj.position_mm, start_mm=traj.position_mm[0])
+
+
+def test_path_too_fast_too_jerky_or_outside_fails(guard):
+    t = np.linspace(0.0, 1.0, 251)
+    base = np.tile([400.0, 0.0, 300.0], (len(t), 1))
+    fast = base.copy()
+    fast[:, 0] += 150.0 * t
+    with pytest.raises(SafetyViolation, match="speed"):
+        guard.check_path(t, fast)
+    jerky = base.copy()
+    jerky[:, 1] += 5.0 * np.sin(2 * np.pi * 3.0 * t)  # a = 5 (6 pi)^2 ~ 1777 mm/s^2, v ~ 94 mm/s
+    with pytest.raises(SafetyViolation, match="acceleration"):
+        guard.check_path(t, jerky)
+    outside = base.copy()
+    outside[:, 2] += 225.0 * t**2  # ends at z=525 mm > 500 (checked before speed)
+    with pytest.raises(SafetyViolation, match="leaves the workspace"):
+        guard.check_path(t, outside)
+
+
+def test_path_must_start_at_the_robot(guard):
+    t = np.linspace(0.0, 1.0, 11)
+    p = np.tile([400.0, 0.0, 300.0], (11, 1))
+    guard.check_path(t, p, start_mm=[400.5, 0.0, 300.0])
+    with pytest.raises(SafetyViolation, match="move to its start"):
+        guard.check_path(t, p, start_mm=[405.0, 0.0, 300.0])
+
+
+def test_setpoint_checks(guard):
+    guard.check_setpoint(np.array([400.0, 0.0, 300.0]), np.array([50.0, 0.0, 0.0]))
+    with pytest.raises(SafetyViolation):
+        guard.check_setpoint(np.array([600.0, 0.0, 300.0]))
+    with pytest.raises(SafetyViolation):
+        guard.check_setpoint(np.array([400.0, 0.0, 300.0]), np.array([0.0, 120.0, 0.0]))
