@@ -2,6 +2,8 @@
 
 Closed loop: the frames show wherever the (mock) robot really was when the frame was exposed.
 Runs in real time at the configured fps, or on a simulated clock as fast as rendering allows.
+With `keep_every_frame`, a renderer slower than the frame rate delivers every exposure late instead
+of losing frames (the poses come from the robot's history, so the images are still exact).
 Fault switches: dropped frames, timestamp jitter, left/right skew and capture latency (a frame
 is stamped `latency_s` after its exposure, as a real grabber does). Frames go through the same
 StereoPairer as the real cameras.
@@ -62,8 +64,10 @@ class MockStereoCamera:
         t0_s: float | None = None,
         tolerance_s: float | None = None,
         seed: int = 0,
+        keep_every_frame: bool = False,
     ) -> None:
         self.fps = fps
+        self.keep_every_frame = keep_every_frame
         self.faults = faults or CameraFaults()
         self.simulated = simulated
         self._renderer = renderer
@@ -105,7 +109,7 @@ class MockStereoCamera:
         if self._closed:
             raise NoFramesError("camera closed")
         timeout_s = 1.0 if timeout_s is None else timeout_s
-        if not self.simulated:
+        if not self.simulated and not self.keep_every_frame:
             self._skip_missed_ticks()
         start = self._t0_s + self._tick / self.fps
         while not self._pending:

@@ -13,12 +13,23 @@ Phantom = Literal["tissue", "print3d"]
 
 
 class VirtualMask(BaseModel):
-    """A virtual mask hiding the target's boundary: a band of `border_px` around the template is blacked out."""
+    """A virtual mask hiding the target's boundary: only a centred window of the images stays visible.
+
+    It is overlaid on the images before tracking (real and mock rigs alike); recordings keep the
+    unmasked frames and note the mask, so a replay can apply the same one.
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     enabled: bool = True
-    border_px: int = Field(default=20, ge=0)
+    window_px: tuple[int, int] = Field(default=(960, 600), description="visible (width, height)")
+
+    @field_validator("window_px")
+    @classmethod
+    def _positive(cls, v: tuple[int, int]) -> tuple[int, int]:
+        if v[0] < 1 or v[1] < 1:
+            raise ValueError("window width and height must be positive")
+        return v
 
 
 class DensitySweep(BaseModel):

@@ -145,6 +145,14 @@ class SafetyLimits(StrictModel):
         return bool(np.all((p >= lo) & (p <= hi)))
 
 
+class BoardConfig(StrictModel):
+    """The calibration checkerboard mounted on the flange: inner corners and square size."""
+
+    cols: int = Field(default=6, ge=2)
+    rows: int = Field(default=4, ge=2)
+    square_mm: float = Field(default=2.5, gt=0)
+
+
 class RigConfig(StrictModel):
     """One rig: robot, cameras, optional sync box, tracker settings, safety limits and calibration files."""
 
@@ -157,6 +165,7 @@ class RigConfig(StrictModel):
     stereo_calibration: Path | None = Field(
         default=None, description="OpenCV YAML stereo calibration"
     )
+    board: BoardConfig = Field(default_factory=BoardConfig)
     camera_to_robot: Path | None = Field(
         default=None, description="JSON from `stereotap calibrate`"
     )

@@ -16,6 +16,7 @@ from drivers.cameras.interface import StereoCamera
 from lab.calibration.board import Board, detect_pair
 from lab.calibration.devices import MovingRobot, settle_and_grab
 from lab.calibration.hand_eye import fit_camera_to_robot, kfold_residuals_mm
+from lab.progress import Progress
 from protocol.calibration import CameraToRobot
 from protocol.errors import ConfigError
 from protocol.io import atomic_write_text
@@ -25,8 +26,6 @@ from protocol.rig import SafetyLimits
 from tracking.geometry import StereoGeometry
 
 log = logging.getLogger(__name__)
-
-Progress = Callable[[int, int, str], None]
 
 
 @dataclass(frozen=True)

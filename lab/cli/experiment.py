@@ -1,0 +1,108 @@
+"""`stereotap calibrate`, `run` and `demo`: the lab's main jobs on a rig from its config."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from lab.demo import run_demo
+from lab.experiment import run_plan
+from lab.rig import open_rig
+from lab.session import calibrate_rig, evaluate_session
+from protocol.io import load_model
+from protocol.plan import ExperimentPlan
+from protocol.rig import RigConfig
+
+
+@contextmanager
+def _bars() -> Iterator[Callable[[str], Callable[[int, int, str], None]]]:
+    """A rich progress display; yields a factory of per-task callbacks."""
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[label]}"),
+    )
+    with Progress(*columns, transient=False) as bars:
+
+        def factory(name: str) -> Callable[[int, int, str], None]:
+            task = bars.add_task(name, total=None, label="")
+
+            def update(done: int, total: int, label: str) -> None:
+                bars.update(task, completed=done, total=total, label=label)
+
+            return update
+
+        yield factory
+
+
+def _confirm(message: str) -> bool:
+    return typer.confirm(message, default=True)
+
+
+def calibrate(
+    rig_path: Annotated[Path, typer.Option("--rig", help="rig config YAML")],
+    out: Annotated[
+        Path, typer.Option("--out", help="folder for camera_to_robot.json and its report")
+    ],
+) -> None:
+    """Run the 125-pose camera-to-robot calibration (checkerboard on the flange)."""
+    config = load_model(RigConfig, rig_path)
+    with open_rig(config, _confirm) as rig, _bars() as bars:
+        fit = calibrate_rig(rig, out, progress=bars("calibration"))
+    held = fit.held_out
+    if held is not None:
+        print(f"held-out residual {held.mean_mm:.3f} +/- {held.std_mm:.3f} mm over {held.n} poses")
+    print(f"saved {out / 'camera_to_robot.json'}")
+
+
+def run(
+    rig_path: Annotated[Path, typer.Option("--rig", help="rig config YAML")],
+    plan_path: Annotated[Path, typer.Option("--plan", help="experiment plan YAML")],
+    out: Annotated[
+        Path, typer.Option("--out", help="output folder (runs/, results.csv, report.md)")
+    ],
+    backend: Annotated[
+        str | None, typer.Option("--backend", help="override the rig's tracking backend")
+    ] = None,
+) -> None:
+    """Execute the experiment plan on the rig, then evaluate it against the robot's ground truth."""
+    config = load_model(RigConfig, rig_path)
+    plan = load_model(ExperimentPlan, plan_path)
+    with open_rig(config, _confirm) as rig:
+        cam_to_robot = rig.camera_to_robot()
+        with _bars() as bars:
+            outcomes = run_plan(rig, plan, out, backend or config.tracking.backend, bars("runs"))
+    evaluation = evaluate_session(out / "runs", cam_to_robot, out)
+    aborted = [o for o in outcomes if o.status != "complete"]
+    print(
+        f"{len(outcomes)} runs, {len(aborted)} aborted; latency {evaluation.latency_s * 1e3:.1f} ms"
+    )
+    print(f"report: {evaluation.report}")
+
+
+def demo(
+    out: Annotated[Path, typer.Option("--out", help="output folder")] = Path("demo-out"),
+    full: Annotated[
+        bool, typer.Option("--full", help="run the whole protocol instead of the reduced one")
+    ] = False,
+    backend: Annotated[str, typer.Option("--backend", help="tracking backend")] = "classical",
+) -> None:
+    """Calibrate and run the (reduced) protocol on the embedded mock rig; write the report."""
+    with _bars() as bars:
+        summary = run_demo(out, full, backend, progress=bars)
+    print(json.dumps(summary, indent=2))
+
+
+def register(app: typer.Typer) -> None:
+    """Add the calibrate, run and demo commands."""
+    app.command("calibrate")(calibrate)
+    app.command("run")(run)
+    app.command("demo")(demo)

@@ -1,0 +1,78 @@
+"""`stereotap demo`: the whole lab on the mock rig — calibration, a reduced protocol, the report."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from lab.experiment import run_plan
+from lab.progress import Progress
+from lab.rig import open_rig
+from lab.session import calibrate_rig, evaluate_session
+from protocol.io import atomic_write_text, save_model
+from protocol.plan import DensitySweep, ExperimentPlan
+from protocol.rig import RigConfig
+
+log = logging.getLogger(__name__)
+
+
+def demo_plan(full: bool = False) -> ExperimentPlan:
+    """The reduced protocol (both phantoms, z/xy/xyz, 10/50/80 mm/s, one short run each) or the full one."""
+    if full:
+        return ExperimentPlan()
+    return ExperimentPlan(
+        velocities_mm_s=[10.0, 50.0, 80.0],
+        repetitions=1,
+        duration_s=4.0,
+        settle_s=0.2,
+        density_sweep=DensitySweep(grid_sizes=[1, 3, 6, 10]),
+    )
+
+
+ProgressFactory = Callable[[str], Progress]
+
+
+def run_demo(
+    out_dir: Path,
+    full: bool = False,
+    backend: str = "classical",
+    rig_config: RigConfig | None = None,
+    progress: ProgressFactory | None = None,
+) -> dict[str, object]:
+    """Calibrate camera-to-robot on the mock rig, run the plan, evaluate; returns the summary."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rig_config = rig_config or RigConfig(rig="mock")
+    plan = demo_plan(full)
+    save_model(rig_config, out_dir / "rig.yaml")
+    save_model(plan, out_dir / "plan.yaml")
+    t0 = time.monotonic()
+    with open_rig(rig_config) as rig:
+        cam_to_robot = calibrate_rig(
+            rig, out_dir / "calibration", plan.calibration.model_copy(
+                update={"centre_mm": tuple(float(v) for v in rig.home.position_mm)}
+            ), progress=progress("calibration") if progress else None,
+        )  # fmt: skip
+        t_cal = time.monotonic() - t0
+        outcomes = run_plan(rig, plan, out_dir, backend, progress("runs") if progress else None)
+    t_runs = time.monotonic() - t0 - t_cal
+    evaluation = evaluate_session(out_dir / "runs", cam_to_robot, out_dir)
+    held = cam_to_robot.held_out
+    summary: dict[str, object] = {
+        "rig": rig_config.rig,
+        "backend": backend,
+        "runs": len(outcomes),
+        "runs_aborted": [o.run_id for o in outcomes if o.status != "complete"],
+        "calibration_held_out_mm": None
+        if held is None
+        else {"mean": held.mean_mm, "std": held.std_mm, "n": held.n},
+        "video_latency_ms": evaluation.latency_s * 1e3,
+        "calibration_s": t_cal,
+        "runs_s": t_runs,
+        "report": str(evaluation.report),
+    }
+    atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary

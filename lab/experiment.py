@@ -1,0 +1,215 @@
+"""The phantom experiment: each planned run moves to its start, records, tracks live and logs truth.
+
+One run: mount the phantom, move to the trajectory's start, settle, open a recording, initialise
+the tracker on the first frame's centre template, stream the trajectory on a worker thread while
+the main thread reads, records and tracks frames, then close the recording complete or aborted.
+Every exit path stops the robot and leaves a readable recording.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from drivers.robot import RobotError, StreamLog
+from drivers.safety import MotionGuard, SafetyViolation
+from lab.evaluation.run import run_meta_from_spec
+from lab.progress import Progress
+from lab.recording import Recorder
+from lab.rig import Rig
+from protocol.plan import ExperimentPlan, RunSpec
+from protocol.records import Event, StereoFrame
+from protocol.trajectory import Trajectory, generate_trajectory
+from tracking.backends import make_point_tracker, make_stereo_matcher
+from tracking.masking import mask_frame
+from tracking.queries import centre_template, grid_points
+from tracking.tracker3d import Tracker3D
+
+log = logging.getLogger(__name__)
+
+
+STREAM_RATE_HZ = 250.0
+_TAIL_S = 0.3  # frames kept after the trajectory ends, so the last poses are seen
+
+
+class PlanRejectedError(ValueError):
+    """The plan breaks the rig's safety limits; nothing moved."""
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """How one run ended."""
+
+    run_id: str
+    run_dir: Path
+    status: str
+    reason: str
+    frames: int
+    tracks: int
+    stream: dict[str, float | int | bool | str]
+
+
+def centre_of(rig: Rig) -> tuple[float, float, float]:
+    """The box centre of every trajectory: the rig's home position."""
+    x, y, z = rig.home.position_mm
+    return float(x), float(y), float(z)
+
+
+def planned_trajectories(plan: ExperimentPlan, rig: Rig) -> list[tuple[RunSpec, Trajectory]]:
+    """Every run of the plan with its trajectory, each checked by the motion guard first."""
+    guard = MotionGuard(rig.config.safety)
+    out = []
+    for spec in plan.runs(centre_of(rig)):
+        try:
+            traj = generate_trajectory(spec.trajectory, STREAM_RATE_HZ)
+        except ValueError as err:
+            raise PlanRejectedError(f"run {spec.run_id}: {err}") from None
+        try:
+            guard.check_speed(spec.trajectory.speed_mm_s)
+            guard.check_path(traj.t_s, traj.position_mm)
+        except SafetyViolation as err:
+            raise PlanRejectedError(f"run {spec.run_id}: {err}") from None
+        out.append((spec, traj))
+    return out
+
+
+class _Streamer(threading.Thread):
+    """Streams one trajectory on its own thread and keeps the outcome."""
+
+    def __init__(self, rig: Rig, traj: Trajectory, recorder: Recorder) -> None:
+        super().__init__(name="robot-stream", daemon=True)
+        self.rig, self.traj, self.recorder = rig, traj, recorder
+        self.stream: StreamLog | None = None
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            self.stream = self.rig.robot.follow(self.traj, on_sample=self.recorder.write_robot)
+        except BaseException as err:  # handed to the main thread, which decides
+            self.error = err
+
+
+def _make_tracker(rig: Rig, backend: str) -> Tracker3D:
+    options = rig.config.tracking
+    kwargs = {}
+    if backend in ("cotracker3", "auto"):
+        kwargs = {
+            "online_weights": options.online_weights,
+            "offline_weights": options.offline_weights,
+        }
+    return Tracker3D(
+        rig.geometry, make_point_tracker(backend, **kwargs), make_stereo_matcher(backend, **kwargs)
+    )
+
+
+def execute_run(
+    rig: Rig,
+    spec: RunSpec,
+    traj: Trajectory,
+    plan: ExperimentPlan,
+    runs_dir: Path,
+    backend: str,
+) -> RunOutcome:
+    """Run one trajectory; the robot is stopped and the recording closed on every exit path."""
+    rig.mount.mount(spec.phantom)
+    start = rig.home.with_position(traj.position_mm[0])
+    rig.robot.move_to(start, min(100.0, rig.config.safety.max_speed_mm_s))
+    time.sleep(plan.settle_s)
+    window = plan.mask.window_px if plan.mask.enabled else None
+    tracking_cfg = rig.config.tracking.model_copy(
+        update={"grid_size": spec.grid_size, "template_px": spec.template_px, "backend": backend}
+    )
+    config = rig.config.model_copy(update={"tracking": tracking_cfg})
+    notes = {
+        "run_meta": asdict(run_meta_from_spec(spec, backend)),
+        "run_spec": spec.model_dump(mode="json"),
+        "mask_window_px": list(window) if window else None,
+        "rig_kind": rig.kind,
+    }
+    run_dir = runs_dir / spec.run_id
+    recorder = Recorder(run_dir, rig.camera.fps, config=config, calibration=rig.stereo, notes=notes)
+    tracker = _make_tracker(rig, backend)
+    frames = tracks = 0
+    status, reason = "complete", ""
+    streamer = _Streamer(rig, traj, recorder)
+    try:
+        first = rig.camera.read(timeout_s=2.0)
+        recorder.write_frame(first)
+        frames += 1
+        queries = grid_points(centre_template(first.left.shape, spec.template_px), spec.grid_size)
+        recorder.write_track(tracker.initialize(mask_frame(first, window), queries))
+        tracks += 1
+        recorder.write_event(Event(time.monotonic(), "stream_start", spec.run_id))
+        streamer.start()
+        t_end: float | None = None
+        while True:
+            frame: StereoFrame = rig.camera.read(timeout_s=2.0)
+            recorder.write_frame(frame)
+            frames += 1
+            for sample in tracker.update(mask_frame(frame, window)):
+                recorder.write_track(sample)
+                tracks += 1
+            if t_end is None and not streamer.is_alive():
+                t_end = time.monotonic()
+            if t_end is not None and frame.meta.t_s > t_end + _TAIL_S:
+                break
+        for sample in tracker.flush():
+            recorder.write_track(sample)
+            tracks += 1
+        streamer.join()
+        if streamer.error is not None:
+            raise streamer.error
+        stream = streamer.stream
+        if stream is not None and stream.aborted:
+            status, reason = "aborted", stream.abort_reason
+    except KeyboardInterrupt:
+        status, reason = "aborted", "interrupted by the operator"
+        raise
+    except (RobotError, OSError, RuntimeError, ValueError) as err:
+        status, reason = "aborted", f"{type(err).__name__}: {err}"
+        raise
+    finally:
+        if status != "complete" or streamer.is_alive():
+            rig.robot.stop()
+        streamer.join(timeout=5.0)
+        summary = streamer.stream.summary() if streamer.stream is not None else {}
+        for event in streamer.stream.events if streamer.stream is not None else []:
+            recorder.write_event(event)
+        stats = {k: float(v) for k, v in summary.items() if isinstance(v, int | float)}
+        stats.update(
+            {
+                f"camera_{k}": float(v)
+                for k, v in asdict(rig.camera.stats()).items()
+                if isinstance(v, int | float)
+            }
+        )
+        recorder.close(status, reason, stats)  # type: ignore[arg-type]
+        log.info(
+            "run %s: %s %s (%d frames, %d tracks)", spec.run_id, status, reason, frames, tracks
+        )
+    return RunOutcome(spec.run_id, run_dir, status, reason, frames, tracks, summary)
+
+
+def run_plan(
+    rig: Rig,
+    plan: ExperimentPlan,
+    out_dir: Path,
+    backend: str = "classical",
+    progress: Progress | None = None,
+) -> list[RunOutcome]:
+    """Execute every run of the plan (checked against the safety limits before any motion)."""
+    runs = planned_trajectories(plan, rig)
+    runs_dir = Path(out_dir) / "runs"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    outcomes = []
+    for k, (spec, traj) in enumerate(runs):
+        if progress is not None:
+            progress(k, len(runs), spec.run_id)
+        outcomes.append(execute_run(rig, spec, traj, plan, runs_dir, backend))
+    if progress is not None:
+        progress(len(runs), len(runs), "done")
+    rig.robot.move_to(rig.home, min(100.0, rig.config.safety.max_speed_mm_s))
+    return outcomes

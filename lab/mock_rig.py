@@ -1,0 +1,120 @@
+"""The mock rig: mock controller (ABB or UR) + simulated stereo world + mock cameras, on loopback.
+
+The only lab module that imports `mocks`. The drivers used are the real ones (`AbbRobot` over
+RWS/EGM, `URRobot` over RTDE), talking to mock controllers that are real servers on 127.0.0.x.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+from collections.abc import Callable
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.robot import Robot
+from lab.rig import Rig
+from mocks.cameras import CameraFaults, MockStereoCamera
+from mocks.world import CheckerboardSpec, StereoWorld, WorldConfig
+from protocol.pose import Pose
+from protocol.rig import RigConfig
+
+log = logging.getLogger(__name__)
+
+# A grabber delivers a frame some time after its exposure; the lab estimates this, never reads it.
+MOCK_CAPTURE_LATENCY_S = 0.035
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class WorldMount:
+    """Swaps the simulated phantom; one world per phantom, built on first use and kept."""
+
+    seed: int
+    board: CheckerboardSpec
+    current: str = "tissue"
+    _worlds: dict[str, StereoWorld] = field(default_factory=dict)
+
+    def world(self, phantom: str | None = None) -> StereoWorld:
+        """The world showing `phantom` (default: the mounted one)."""
+        name = phantom or self.current
+        if name not in self._worlds:
+            config = WorldConfig(phantom=name, seed=self.seed, checkerboard=self.board)  # type: ignore[arg-type]
+            self._worlds[name] = StereoWorld(config)
+        return self._worlds[name]
+
+    def mount(self, phantom: str) -> None:
+        """Put `phantom` on the flange of the simulated robot."""
+        if phantom != self.current:
+            log.info("mock rig: mounting the %s phantom", phantom)
+        self.current = phantom
+        self.world()
+
+    def render(self, pose_at: Callable[[float], Pose], t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Render the mounted phantom (the mock cameras' renderer)."""
+        return self.world().render(pose_at, t_s)
+
+
+def _mock_robot(config: RigConfig, stack: ExitStack) -> tuple[Robot, object]:
+    if config.rig == "mock":
+        from drivers.abb import AbbRobot
+        from mocks.abb import MockIrc5
+
+        egm_port = _free_udp_port()
+        controller = stack.enter_context(
+            MockIrc5(egm_remote=("127.0.0.1", egm_port), seed=config.mock_seed)
+        )
+        robot_cfg = config.robot.model_copy(
+            update={"host": "127.0.0.1", "rws_port": controller.rws_port, "egm_port": egm_port}
+        )
+        return AbbRobot(robot_cfg, config.safety), controller
+    from drivers.ur import URRobot
+    from mocks.ur import MockURController
+
+    host = (
+        config.robot.host
+        if config.robot.host.startswith("127.") and config.robot.host != "127.0.0.1"
+        else "127.0.0.2"
+    )
+    controller = stack.enter_context(MockURController(host=host))
+    return URRobot(config.robot.model_copy(update={"host": host}), config.safety), controller
+
+
+def build_mock_rig(config: RigConfig) -> Rig:
+    """Start the mock controller and cameras for `config` and connect the real driver to them."""
+    stack = ExitStack()
+    try:
+        mount = WorldMount(config.mock_seed, CheckerboardSpec(**config.board.model_dump()))
+        world = mount.world()
+        robot, controller = _mock_robot(config, stack)
+        robot.connect()
+        stack.callback(robot.close)
+        camera = MockStereoCamera(
+            mount,
+            controller,  # type: ignore[arg-type]
+            fps=config.cameras.fps,
+            faults=CameraFaults(latency_s=MOCK_CAPTURE_LATENCY_S),
+            seed=config.mock_seed,
+            keep_every_frame=True,
+        )
+        stack.callback(camera.close)
+    except BaseException:
+        stack.close()
+        raise
+    return Rig(
+        config=config,
+        robot=robot,
+        camera=camera,
+        stereo=world.calibration,
+        mount=mount,
+        home=world.home_pose,
+        kind=config.rig,
+        _stack=stack,
+    )

@@ -1,0 +1,139 @@
+"""A rig built from its config: robot, stereo camera, stereo geometry and the phantom mount.
+
+Real and mock rigs look the same to the rest of the lab; the config's `rig:` field alone decides
+which one is built (`mock`, `ur-mock` come from `lab.mock_rig`, the only module that imports mocks).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+from drivers.cameras import StereoCamera
+from drivers.robot import Robot
+from protocol.calibration import CameraToRobot, StereoCalibration
+from protocol.errors import ConfigError
+from protocol.pose import Pose
+from protocol.rig import RigConfig
+from tracking.geometry import StereoGeometry
+
+log = logging.getLogger(__name__)
+
+
+class PhantomMount(Protocol):
+    """Puts a phantom (tissue, print3d, checkerboard) on the flange before the runs that need it."""
+
+    def mount(self, phantom: str) -> None: ...
+
+
+@dataclass
+class OperatorMount:
+    """On a real rig a person swaps phantoms; `confirm` asks them (the CLI passes a prompt)."""
+
+    confirm: Callable[[str], bool]
+    current: str | None = None
+
+    def mount(self, phantom: str) -> None:
+        """Ask for `phantom` to be mounted unless it already is; refusing stops the session."""
+        if phantom == self.current:
+            return
+        if not self.confirm(f"Mount the '{phantom}' phantom on the flange, then confirm"):
+            raise RuntimeError(f"operator did not confirm mounting the '{phantom}' phantom")
+        self.current = phantom
+
+
+@dataclass
+class Rig:
+    """Everything a session drives; `close()` stops the robot and releases the devices."""
+
+    config: RigConfig
+    robot: Robot
+    camera: StereoCamera
+    stereo: StereoCalibration
+    mount: PhantomMount
+    home: Pose
+    kind: str
+    latency_hint_s: float | None = None
+    _stack: ExitStack = field(default_factory=ExitStack, repr=False)
+
+    @property
+    def geometry(self) -> StereoGeometry:
+        """Stereo geometry of the rig's calibration."""
+        return StereoGeometry(self.stereo)
+
+    def camera_to_robot(self, default_dir: Path | None = None) -> CameraToRobot:
+        """The camera-to-robot transform from the config, or `default_dir/camera_to_robot.json`."""
+        path = self.config.camera_to_robot
+        if path is None and default_dir is not None:
+            path = default_dir / "camera_to_robot.json"
+        if path is None:
+            raise ConfigError(
+                "camera_to_robot: no camera-to-robot calibration configured; "
+                "run `stereotap calibrate` first and set camera_to_robot in the rig config"
+            )
+        return CameraToRobot.load(path)
+
+    def close(self) -> None:
+        """Stop the robot, close the camera and connections, stop any mock servers."""
+        try:
+            self.robot.stop()
+        except Exception:  # the robot may already be gone; closing goes on regardless
+            log.exception("stopping the robot while closing the rig failed")
+        self._stack.close()
+
+
+def _load_stereo(config: RigConfig) -> StereoCalibration:
+    if config.stereo_calibration is None:
+        raise ConfigError(
+            "stereo_calibration: a real rig needs a stereo calibration file; "
+            "make one with `stereotap calibrate-stereo`"
+        )
+    return StereoCalibration.load(config.stereo_calibration)
+
+
+def _real_rig(config: RigConfig, confirm: Callable[[str], bool]) -> Rig:
+    from drivers.cameras.v4l2 import V4L2StereoCamera
+
+    stereo = _load_stereo(config)
+    stack = ExitStack()
+    if config.rig == "abb":
+        from drivers.abb import AbbRobot
+
+        robot: Robot = AbbRobot(config.robot, config.safety)
+    elif config.rig == "ur":
+        from drivers.ur import URRobot
+
+        robot = URRobot(config.robot, config.safety)
+    else:
+        raise ConfigError(f"rig: unknown real rig kind {config.rig!r}")
+    robot.connect()
+    stack.callback(robot.close)
+    try:
+        camera = V4L2StereoCamera(config.cameras)
+    except BaseException:
+        stack.close()
+        raise
+    stack.callback(camera.close)
+    home = Pose.from_position(config.home_mm, robot.current_pose().pose.quat_wxyz)
+    return Rig(
+        config, robot, camera, stereo, OperatorMount(confirm), home, config.rig, _stack=stack
+    )
+
+
+@contextmanager
+def open_rig(config: RigConfig, confirm: Callable[[str], bool] | None = None) -> Iterator[Rig]:
+    """Build, connect and yield the rig; on any exit the robot is stopped and devices closed."""
+    if config.rig in ("mock", "ur-mock"):
+        from lab.mock_rig import build_mock_rig
+
+        rig = build_mock_rig(config)
+    else:
+        rig = _real_rig(config, confirm or (lambda _msg: False))
+    try:
+        yield rig
+    finally:
+        rig.close()

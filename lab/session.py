@@ -1,0 +1,91 @@
+"""A lab session on one rig: camera-to-robot calibration, the experiment protocol, evaluation.
+
+`open_rig` (lab.rig) gives a connected rig that is stopped and closed on every exit; this module
+strings the steps together the way `stereotap calibrate`, `run` and `demo` use them.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lab.calibration.board import Board
+from lab.calibration.routine import run_camera_to_robot
+from lab.evaluation.batch import evaluate_runs
+from lab.evaluation.loader import find_run_dirs, load_run
+from lab.evaluation.metrics import RunResult
+from lab.evaluation.results import write_results_csv
+from lab.experiment import Progress
+from lab.latency import motion_latency
+from lab.report.markdown import write_report
+from lab.rig import Rig
+from protocol.calibration import CameraToRobot
+from protocol.poses import PoseSetSpec, make_pose_set
+
+log = logging.getLogger(__name__)
+
+
+def calibrate_rig(
+    rig: Rig,
+    out_dir: Path,
+    poses: PoseSetSpec | None = None,
+    settle_s: float = 0.3,
+    speed_mm_s: float = 50.0,
+    progress: Progress | None = None,
+) -> CameraToRobot:
+    """The 125-pose camera-to-robot routine around the rig's home; saves to `out_dir`."""
+    spec = poses or PoseSetSpec(centre_mm=tuple(float(v) for v in rig.home.position_mm))  # type: ignore[arg-type]
+    board = Board(rig.config.board.cols, rig.config.board.rows, rig.config.board.square_mm)
+    rig.mount.mount("checkerboard")
+    rig.robot.move_to(rig.home, speed_mm_s)
+    rig.stereo.save(Path(out_dir) / "stereo.yaml")
+    result = run_camera_to_robot(
+        rig.robot, rig.camera, rig.geometry, make_pose_set(spec), settle_s, progress,
+        board=board, speed_mm_s=speed_mm_s, safety=rig.config.safety,
+    )  # fmt: skip
+    result.save(Path(out_dir))
+    return result.affine
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """What `evaluate_session` produced."""
+
+    results: list[RunResult]
+    skipped: list[str]
+    latency_s: float
+    latency_per_run_s: dict[str, float]
+    report: Path
+
+
+def session_latency_s(run_dirs: list[Path]) -> tuple[float, dict[str, float]]:
+    """Video-to-robot latency: the median over runs of the motion cross-correlation estimate."""
+    per_run: dict[str, float] = {}
+    for d in run_dirs:
+        run = load_run(d)
+        ok = run.track_valid
+        if ok.sum() < 20 or not run.meta.complete:
+            continue
+        est = motion_latency(
+            run.track_t_s[ok], run.track_position_cam_mm[ok], run.truth_t_s, run.truth_position_mm
+        )
+        per_run[run.meta.run_id] = est.lag_s
+    lat = float(np.median(list(per_run.values()))) if per_run else 0.0
+    return lat, per_run
+
+
+def evaluate_session(
+    runs_dir: Path, cam_to_robot: CameraToRobot, out_dir: Path, include_incomplete: bool = False
+) -> Evaluation:
+    """Estimate the latency once for the session, apply it to every run, write results and report."""
+    dirs = find_run_dirs([runs_dir])
+    latency, per_run = session_latency_s(dirs)
+    log.info("video-to-robot latency: %.1f ms (median of %d runs)", latency * 1e3, len(per_run))
+    runs = [load_run(d) for d in dirs]
+    results, skipped = evaluate_runs(runs, cam_to_robot, latency, include_incomplete)
+    write_results_csv(results, Path(out_dir) / "results.csv")
+    report = write_report(results, Path(out_dir), [cam_to_robot], skipped)
+    return Evaluation(results, skipped, latency, per_run, report)
