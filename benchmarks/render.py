@@ -1,12 +1,14 @@
 """Milliseconds per simulated 1920x1080 stereo pair, per phantom, with motion blur off and on.
 
 Run: .venv/bin/python benchmarks/render.py [--pairs N] [--speed-mm-s V]
-The mock cameras need <= 33.3 ms per pair for 30 FPS.
+The mock cameras need <= 33.3 ms per pair for 30 FPS. Wall time depends on what else the cores
+are doing, so the CPU time per pair (all threads) and the load average are printed beside it.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -21,7 +23,10 @@ def main() -> None:
     parser.add_argument("--speed-mm-s", type=float, default=50.0)
     args = parser.parse_args()
     direction = np.array([0.6, 0.64, -0.48])  # robot-frame unit vector: in-plane and depth motion
-    print(f"{'phantom':<13}{'blur':<6}{'ms/pair median':>16}{'p90':>8}{'FPS':>7}")
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    print(
+        f"{'phantom':<13}{'blur':<6}{'ms/pair median':>16}{'p90':>8}{'FPS':>7}{'CPU ms/pair':>13}"
+    )
     for phantom in ("tissue", "print3d", "checkerboard"):
         for blur in (False, True):
             world = StereoWorld(WorldConfig(phantom=phantom, seed=0, blur=blur))
@@ -33,15 +38,19 @@ def main() -> None:
 
             world.render(pose_at, 0.0)  # warm-up
             times = []
+            cpu0 = time.process_time()
             for i in range(args.pairs):
                 t0 = time.perf_counter()
                 world.render(pose_at, 0.1 + i / 30.0)
                 times.append(time.perf_counter() - t0)
+            cpu_ms = (time.process_time() - cpu0) * 1000 / args.pairs
             ms = np.array(times) * 1000
             med = float(np.median(ms))
             print(
-                f"{phantom:<13}{'on' if blur else 'off':<6}{med:>16.1f}{np.percentile(ms, 90):>8.1f}{1000 / med:>7.1f}"
+                f"{phantom:<13}{'on' if blur else 'off':<6}{med:>16.1f}"
+                f"{np.percentile(ms, 90):>8.1f}{1000 / med:>7.1f}{cpu_ms:>13.1f}"
             )
+    print(f"load average {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":
