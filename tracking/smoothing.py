@@ -1,4 +1,5 @@
-"""Optional fixed-lag smoothing of the 3D track: a local linear fit centred on each sample,
+"""Optional fixed-lag smoothing of the 3D track: a local quadratic fit centred on each sample
+(exact under constant acceleration, so turns are not cut),
 which holds `half_window` samples back (the 3D tracker adds that delay to the reported latency)."""
 
 from __future__ import annotations
@@ -11,11 +12,12 @@ import numpy as np
 from protocol.records import TrackSample
 
 
-def _local_linear(t_s: np.ndarray, xyz: np.ndarray, t0: float) -> np.ndarray:
-    """Value at t0 of a least-squares line through (t_s, xyz) on each axis."""
+def _local_fit(t_s: np.ndarray, xyz: np.ndarray, t0: float) -> np.ndarray:
+    """Value at t0 of a least-squares parabola (a line with fewer than 4 samples) on each axis."""
     if len(t_s) < 2:
         return xyz[0]
-    A = np.column_stack([np.ones(len(t_s)), t_s - t0])
+    dt = t_s - t0
+    A = np.column_stack([np.ones(len(dt)), dt, dt * dt] if len(dt) >= 4 else [np.ones(len(dt)), dt])
     coef, *_ = np.linalg.lstsq(A, xyz, rcond=None)
     return coef[0]
 
@@ -52,5 +54,5 @@ class FixedLagSmoother:
             return centre
         t = np.array([s.t_s for s in hood])
         xyz = np.array([s.position_mm for s in hood])
-        pos = _local_linear(t, xyz, centre.t_s)
+        pos = _local_fit(t, xyz, centre.t_s)
         return replace(centre, position_mm=(float(pos[0]), float(pos[1]), float(pos[2])))

@@ -4,12 +4,15 @@ windows, LK sub-pixel refinement, and a left-right consistency check."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import cv2
 import numpy as np
 
 from tracking.classical.patches import parabola_peak, row_zncc, to_grey
 from tracking.interfaces import StereoResult, check_pair, check_points
+
+WindowMode = Literal["centred", "fallback", "best"]
 
 
 def window_offsets(radius: int, shifted: bool) -> np.ndarray:
@@ -38,14 +41,17 @@ class EpipolarMatcher:
     The right point lies on the same row at x - d, d in [min_disparity_px, max_disparity_px]
     (None: as far as the image edge). `score` is the ZNCC peak; `valid` means a peak inside the
     range, a textured patch, and agreement of the right-to-left search within `lr_tolerance_px`.
+    `windows`: "centred" uses the window centred on the point; "best" the best of it and four
+    corner-shifted ones (robust at depth edges and next to saturated or flat areas, 5x the cost);
+    "fallback" tries the centred one first and the shifted ones only where it fails.
     """
 
-    patch_radius: int = 5
+    patch_radius: int = 12
     min_disparity_px: float = 0.0
     max_disparity_px: float | None = None
-    shifted_windows: bool = False
+    windows: WindowMode = "fallback"
     lr_tolerance_px: float = 1.0
-    min_score: float = 0.3
+    min_score: float = 0.6
     refine_lk: bool = True
     max_refine_shift_px: float = 1.0
     min_patch_std: float = 1.0
@@ -73,8 +79,33 @@ class EpipolarMatcher:
         d_max = np.broadcast_to(np.asarray(max_disparity_px, dtype=np.float64), len(pts))
         left8, right8 = to_grey(left), to_grey(right)
         left32, right32 = left8.astype(np.float32), right8.astype(np.float32)
+        images = (left8, right8, left32, right32)
+        n = len(pts)
+        out = np.full((n, 2), np.nan)
+        score = np.zeros(n)
+        valid = np.zeros(n, dtype=bool)
+        first = "best" if self.windows == "best" else "centred"
+        todo = np.arange(n)
+        for mode in (first, "best") if self.windows == "fallback" else (first,):
+            o, sc, v = self._match(images, pts[todo], d_min[todo], d_max[todo], mode == "best")
+            out[todo], score[todo], valid[todo] = o, sc, v
+            todo = todo[~v]
+            if len(todo) == 0:
+                break
+        return StereoResult(points_right_xy=out, score=score, valid=valid)
+
+    def _match(
+        self,
+        images: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+        pts: np.ndarray,
+        d_min: np.ndarray,
+        d_max: np.ndarray,
+        shifted: bool,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One pass of search, refinement and left-right check with one set of windows."""
+        left8, right8, left32, right32 = images
         width = left8.shape[1]
-        offsets = window_offsets(self.patch_radius, self.shifted_windows)
+        offsets = window_offsets(self.patch_radius, shifted)
         n = len(pts)
         out = np.full((n, 2), np.nan)
         score = np.zeros(n)
@@ -98,7 +129,7 @@ class EpipolarMatcher:
                 right32, left32, out[i, 0], out[i, 1], x_lo, d_hi - d_min[i], offsets
             )
             valid[i] = back is not None and abs(back.x - pts[i, 0]) <= self.lr_tolerance_px
-        return StereoResult(points_right_xy=out, score=score, valid=valid)
+        return out, score, valid
 
     def _search(
         self,

@@ -1,0 +1,150 @@
+"""Tracker3D on the simulated world (tissue and 3D-print phantoms, blur and noise on), measured
+with the paper's metric; late-emitting trackers, smoothing, query selection, bad input."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+from tracking_scenes import Sequence, paper_error_mm, sequence
+
+from protocol.records import FrameMeta, StereoFrame, TrackSample
+from tracking.classical import EpipolarMatcher, LKTracker
+from tracking.geometry import StereoGeometry
+from tracking.interfaces import TrackResult
+from tracking.queries import centre_template, template_mask, trackable_points
+from tracking.tracker3d import Tracker3D
+
+PAPER_MM = {10.0: 1.1, 50.0: 2.0}  # the paper's 3D error at these speeds (chicken, best case)
+
+
+def _track(
+    seq: Sequence, tracker: Tracker3D, queries: np.ndarray | None = None
+) -> list[TrackSample]:
+    samples = [tracker.initialize(seq.frames[0], queries)]
+    for frame in seq.frames[1:]:
+        samples.extend(tracker.update(frame))
+    samples.extend(tracker.flush())
+    return samples
+
+
+def _classical(seq: Sequence, **kw: object) -> Tracker3D:
+    return Tracker3D(StereoGeometry(seq.world.calibration), LKTracker(), EpipolarMatcher(), **kw)
+
+
+def _error(seq: Sequence, samples: list[TrackSample]) -> float:
+    tracked = np.array([s.position_mm for s in samples])
+    return paper_error_mm(tracked, seq.truth_cam_mm, seq.world.truth.T_robot_cam, seq.axes)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("speed_mm_s", [10.0, 50.0])
+@pytest.mark.parametrize("stage", ["z", "xy", "xyz"])
+def test_error_well_under_the_papers(stage: str, speed_mm_s: float) -> None:
+    seq = sequence(stage, speed_mm_s, 1.2)
+    samples = _track(seq, _classical(seq))
+    assert [s.frame_seq for s in samples] == list(range(len(seq.frames)))
+    assert all(s.valid for s in samples)
+    moved = np.linalg.norm(np.diff(seq.truth_cam_mm, axis=0), axis=1).sum()
+    err = _error(seq, samples)
+    print(f"\n{stage} at {speed_mm_s:.0f} mm/s: path {moved:.1f} mm, mean 3D error {err:.3f} mm")
+    assert moved > 0.6 * speed_mm_s * 1.2  # the scene really moved
+    assert err < 0.35 * PAPER_MM[speed_mm_s]
+
+
+@pytest.mark.slow
+def test_3d_print_phantom_is_tracked_without_loss() -> None:
+    seq = sequence("xyz", 10.0, 1.2, phantom="print3d")
+    samples = _track(seq, _classical(seq))
+    assert all(s.valid and s.n_inliers >= 3 for s in samples)
+    assert _error(seq, samples) < 0.35 * PAPER_MM[10.0]
+
+
+@dataclass
+class WindowedTracker:
+    """Wraps a per-frame tracker to emit like a windowed one: results in batches of `step`,
+    the newest `step` frames late, plus the tail on flush."""
+
+    inner: LKTracker
+    step: int = 4
+    latency_frames: int = 7
+    _held: list[TrackResult] = field(default_factory=list)
+
+    def initialize(self, frame: np.ndarray, points_xy: np.ndarray) -> TrackResult:
+        return self.inner.initialize(frame, points_xy)
+
+    def update(self, frame: np.ndarray) -> list[TrackResult]:
+        self._held.extend(self.inner.update(frame))
+        if len(self._held) < 2 * self.step:
+            return []
+        out, self._held = self._held[: self.step], self._held[self.step :]
+        return out
+
+    def flush(self) -> list[TrackResult]:
+        out, self._held = self._held, []
+        return out
+
+
+def test_late_results_give_the_same_track_as_a_per_frame_tracker() -> None:
+    seq = sequence("xyz", 50.0, 0.6)
+    geometry = StereoGeometry(seq.world.calibration)
+    direct = _track(seq, Tracker3D(geometry, LKTracker(), EpipolarMatcher()))
+    tracker = Tracker3D(geometry, WindowedTracker(LKTracker()), EpipolarMatcher())
+    batches = (
+        [len(tracker.update(f)) for f in seq.frames[1:]]
+        if tracker.initialize(seq.frames[0])
+        else []
+    )
+    assert batches[:7] == [0] * 7 and set(batches) == {0, 4}
+    assert tracker.latency_frames == 7
+    tracker = Tracker3D(geometry, WindowedTracker(LKTracker()), EpipolarMatcher())
+    late = _track(seq, tracker)
+    assert [s.frame_seq for s in late] == [s.frame_seq for s in direct]
+    assert np.allclose([s.position_mm for s in late], [s.position_mm for s in direct])
+    waits = [s.latency_s["total_s"] for s in late[1:5]]
+    assert min(waits) > max(s.latency_s["total_s"] for s in direct[1:5])
+
+
+def test_smoothing_holds_back_what_it_reports() -> None:
+    seq = sequence("xyz", 50.0, 0.6)
+    tracker = _classical(seq, smoothing_half_window=2)
+    assert tracker.latency_frames == 2
+    tracker.initialize(seq.frames[0])
+    counts = [len(tracker.update(f)) for f in seq.frames[1:]]
+    assert counts[:1] == [0] and all(c == 1 for c in counts[2:])
+    tail = tracker.flush()
+    assert len(tail) == 2
+    raw = _track(seq, _classical(seq))
+    smooth = _track(seq, _classical(seq, smoothing_half_window=2))
+    assert [s.frame_seq for s in smooth] == [s.frame_seq for s in raw]
+    assert all("smoothing_s" in s.latency_s for s in smooth[1:-2])
+    assert _error(seq, smooth) < 1.5 * _error(seq, raw) + 0.05
+
+
+@pytest.mark.slow
+def test_uniform_grid_versus_trackable_points() -> None:
+    """The paper's open question on one run: a 3x3 grid vs the 9 strongest corners."""
+    seq = sequence("xy", 50.0, 1.2)
+    first = seq.frames[0].left
+    mask = template_mask(first.shape, centre_template(first.shape, 100))
+    selected = trackable_points(first, mask, 9)
+    assert len(selected) == 9
+    uniform_err = _error(seq, _track(seq, _classical(seq)))
+    selected_err = _error(seq, _track(seq, _classical(seq), selected))
+    print(f"\nxy 50 mm/s: uniform 3x3 {uniform_err:.3f} mm, Shi-Tomasi 9 {selected_err:.3f} mm")
+    assert uniform_err < 0.7 and selected_err < 0.7
+
+
+def test_bad_frames_are_a_clear_error() -> None:
+    seq = sequence("xyz", 50.0, 0.6)
+    tracker = _classical(seq)
+    frame = seq.frames[0]
+    small = StereoFrame(frame.left[:540, :960], frame.right[:540, :960], FrameMeta(0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="calibration is for 1920x1080"):
+        tracker.initialize(small)
+    odd = StereoFrame(frame.left, frame.right[:1000], FrameMeta(0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="differ in size"):
+        tracker.initialize(odd)
+    with pytest.raises(ValueError, match="outside"):
+        tracker.initialize(frame, np.array([[2000.0, 10.0]]))

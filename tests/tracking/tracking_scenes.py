@@ -1,0 +1,91 @@
+"""Test scenes: random textures with known motion, and short simulated-world sequences."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from mocks.world import StereoWorld, WorldConfig
+from protocol.pose import Pose
+from protocol.records import FrameMeta, StereoFrame
+from protocol.trajectory import STAGE_AXES, TrajectorySpec, generate_trajectory
+
+FPS = 30.0
+
+
+def texture(shape: tuple[int, int], seed: int = 0, sigma: float = 1.5) -> np.ndarray:
+    """A blurred random grey texture (uint8) with detail at several scales."""
+    rng = np.random.default_rng(seed)
+    h, w = shape
+    out = np.zeros((h, w), np.float32)
+    for scale in (1, 4, 16):
+        small = rng.random((h // scale + 2, w // scale + 2)).astype(np.float32)
+        out += cv2.resize(small, (w + 2 * scale, h + 2 * scale))[
+            scale : scale + h, scale : scale + w
+        ]
+    out = cv2.GaussianBlur(out, (0, 0), sigma)
+    out = (out - out.min()) / (out.max() - out.min())
+    return (40 + 175 * out).astype(np.uint8)
+
+
+def shifted(image: np.ndarray, dx: float, dy: float) -> np.ndarray:
+    """`image` moved by (dx, dy) pixels (content at x appears at x + dx), sub-pixel."""
+    M = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]])
+    return cv2.warpAffine(
+        image, M, image.shape[1::-1], flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT
+    )
+
+
+@dataclass
+class Sequence:
+    """Rendered raw stereo frames with the target's camera-frame truth per frame."""
+
+    world: StereoWorld
+    frames: list[StereoFrame]
+    truth_cam_mm: np.ndarray
+    axes: tuple[int, ...]
+
+
+@lru_cache(maxsize=2)
+def world(phantom: str = "tissue") -> StereoWorld:
+    """The simulated world with blur and sensor noise on (cached)."""
+    return StereoWorld(WorldConfig(phantom=phantom, seed=0, blur=True, noise_sigma=2.0))
+
+
+@lru_cache(maxsize=8)
+def sequence(
+    stage: str, speed_mm_s: float, duration_s: float, phantom: str = "tissue", seed: int = 1
+) -> Sequence:
+    """Frames at 30 FPS along a random trajectory of the stage (cached per argument set)."""
+    w = world(phantom)
+    spec = TrajectorySpec(stage=stage, speed_mm_s=speed_mm_s, duration_s=duration_s, seed=seed)
+    traj = generate_trajectory(spec)
+    home = w.home_pose
+
+    def pose_at(t_s: float) -> Pose:
+        return home.with_position(home.position + traj.position_at(t_s))
+
+    frames, truth = [], []
+    for i in range(round(duration_s * FPS)):
+        t_s = i / FPS
+        left, right = w.render(pose_at, t_s)
+        frames.append(StereoFrame(left, right, FrameMeta(i, t_s, t_s, i, i)))
+        truth.append(w.target_cam_mm(pose_at(t_s)))
+    return Sequence(w, frames, np.array(truth), STAGE_AXES[stage])
+
+
+def paper_error_mm(
+    tracked_cam_mm: np.ndarray,
+    truth_cam_mm: np.ndarray,
+    T_robot_cam: np.ndarray,
+    axes: tuple[int, ...],
+) -> float:
+    """The paper's metric: subtract initial positions, map into the robot frame, mean Euclidean
+    distance over the moved axes."""
+    R = np.asarray(T_robot_cam)[:3, :3]
+    d_track = (tracked_cam_mm - tracked_cam_mm[0]) @ R.T
+    d_true = (truth_cam_mm - truth_cam_mm[0]) @ R.T
+    return float(np.mean(np.linalg.norm((d_track - d_true)[:, list(axes)], axis=1)))
