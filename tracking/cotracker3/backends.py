@@ -154,11 +154,11 @@ class CoTrackerOnlineTracker:
 
     def _speculate(self) -> list[TrackResult]:
         """Estimate the newest frame with a throw-away window (every_frame mode)."""
-        state = self.model.state
+        saved = replace(self.model.state)  # the model replaces, never mutates, its tensors
         if self._last is None or self._count > self._last.tracks.shape[1]:
             self._run(self._count)
             # Keep the feature cache (bit-identical reuse), discard the rest of the state.
-            self.model.state = replace(state, cache=self.model.state.cache)
+            self.model.state = replace(saved, cache=self.model.state.cache)
         return self._results(self._count)
 
     def _results(self, end: int) -> list[TrackResult]:

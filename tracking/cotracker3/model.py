@@ -68,13 +68,9 @@ class CoTracker3Base(nn.Module):
         self.encoder_batch: int | None = 1
 
     def set_fast(self, fast: bool = True) -> None:
-        """Select the optimised path (fused attention) or the exact one (the reference's order
-        of operations); they differ only by float32 rounding."""
-        self.set_fused_attention(fast)
-
-    def set_fused_attention(self, fused: bool) -> None:
-        """Switch every attention layer between the exact and the fused kernel."""
-        self.updateformer.set_fused_attention(fused)
+        """Select the optimised transformer path or the exact one (the reference's order of
+        operations); they differ only by float32 rounding."""
+        self.updateformer.set_fast(fast)
 
     @staticmethod
     def check_input(video: Tensor) -> None:

@@ -105,6 +105,9 @@ class UpdateTransformer(nn.Module):
             return nn.ModuleList(kind(hidden_size, num_heads, mlp_ratio) for _ in range(depth))
 
         self.time_blocks = blocks(AttnBlock)
+        # Fast path: the first time block sees the virtual tracks identical in every frame (they
+        # carry no time embedding), so it is run once on a length-1 sequence and broadcast.
+        self.shortcut_virtual = False
         self.space_virtual_blocks = blocks(AttnBlock)
         self.space_point2virtual_blocks = blocks(CrossAttnBlock)
         self.space_virtual2point_blocks = blocks(CrossAttnBlock)
@@ -118,19 +121,28 @@ class UpdateTransformer(nn.Module):
         nn.init.trunc_normal_(self.flow_head.weight, std=0.001)
         nn.init.trunc_normal_(self.vis_conf_head.weight, std=0.001)
 
-    def set_fused_attention(self, fused: bool) -> None:
-        """Use the fused attention kernel (same maths, different float32 rounding)."""
+    def set_fast(self, fast: bool) -> None:
+        """Fused attention kernel and the virtual-track shortcut: same maths, other rounding."""
+        self.shortcut_virtual = fast
         for m in self.modules():
             if isinstance(m, Attention):
-                m.fused = fused
+                m.fused = fast
 
     def forward(self, x: Tensor) -> Tensor:
         tokens = self.input_transform(x)
         B, N, T, D = tokens.shape
-        tokens = torch.cat([tokens, self.virual_tracks.repeat(B, 1, T, 1)], dim=1)
-        M = tokens.shape[1]
+        V = self.num_virtual_tracks
+        M = N + V
         for i, time_block in enumerate(self.time_blocks):
-            tokens = time_block(tokens.reshape(B * M, T, D)).reshape(B, M, T, D)
+            if i == 0 and self.shortcut_virtual:
+                points = time_block(tokens.reshape(B * N, T, D)).reshape(B, N, T, D)
+                virtual = time_block(self.virual_tracks.reshape(V, 1, D))
+                virtual = virtual.reshape(1, V, 1, D).expand(B, V, T, D)
+                tokens = torch.cat([points, virtual], dim=1)
+            else:
+                if i == 0:
+                    tokens = torch.cat([tokens, self.virual_tracks.repeat(B, 1, T, 1)], dim=1)
+                tokens = time_block(tokens.reshape(B * M, T, D)).reshape(B, M, T, D)
             space = tokens.permute(0, 2, 1, 3).reshape(B * T, M, D)
             points, virtual = space[:, :N], space[:, N:]
             virtual = self.space_virtual2point_blocks[i](virtual, points)

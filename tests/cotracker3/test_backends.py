@@ -1,0 +1,101 @@
+"""The tracking-interface adapters: emission order and latency, state handling, stereo."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tracking.cotracker3.backends import (
+    CoTrackerOnlineTracker,
+    CoTrackerStereoMatcher,
+    frame_to_tensor,
+    make_point_tracker,
+)
+from tracking.cotracker3.offline import CoTracker3Offline
+from tracking.cotracker3.online import CoTracker3Online
+from tracking.interfaces import PointTracker, StereoMatcher
+
+SMALL = (32, 48)  # a small model resolution and few virtual tracks keep these tests quick
+FEW = 4
+PTS = np.array([[20.0, 15.0], [40.0, 30.0]])
+
+
+@pytest.fixture(scope="module")
+def small_online() -> CoTracker3Online:
+    torch.manual_seed(0)
+    return CoTracker3Online(model_resolution=SMALL, num_virtual_tracks=FEW).eval()
+
+
+def _frames(n: int) -> list[np.ndarray]:
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 255, (60, 80, 3), dtype=np.uint8)
+    return [np.roll(base, (i, 2 * i), axis=(0, 1)) for i in range(n)]
+
+
+def _stream(tracker: CoTrackerOnlineTracker, frames: list[np.ndarray]):
+    tracker.initialize(frames[0], PTS)
+    per_update = [tracker.update(f) for f in frames[1:]]
+    return per_update, tracker.flush()
+
+
+def test_protocols(small_online) -> None:
+    assert isinstance(CoTrackerOnlineTracker(small_online), PointTracker)
+    assert isinstance(
+        CoTrackerStereoMatcher(CoTracker3Offline(model_resolution=SMALL, num_virtual_tracks=FEW)),
+        StereoMatcher,
+    )
+
+
+def test_short_stream_is_reported_on_flush(small_online) -> None:
+    per_update, tail = _stream(CoTrackerOnlineTracker(small_online), _frames(10))
+    assert all(batch == [] for batch in per_update)
+    assert [r.frame_index for r in tail] == list(range(1, 10))
+    assert tail[0].points_xy.shape == (2, 2) and tail[0].visible.dtype == bool
+
+
+def test_stream_ending_on_a_step_keeps_last_window(small_online) -> None:
+    per_update, tail = _stream(CoTrackerOnlineTracker(small_online), _frames(24))
+    assert [len(b) for b in per_update if b] == [7, 8]
+    assert small_online.state.ind == 16  # no tail window was run
+    assert [r.frame_index for r in tail] == list(range(16, 24))
+
+
+def test_every_frame_mode(small_online) -> None:
+    frames = _frames(20)  # speculative windows before and after the first committed one
+    per_update, tail = _stream(CoTrackerOnlineTracker(small_online, emit="every_frame"), frames)
+    assert [[r.frame_index for r in b] for b in per_update] == [[i] for i in range(1, 20)]
+    assert tail == []
+    committed = small_online.state.coords
+    # The speculative windows leave the committed state exactly as the windowed mode has it.
+    windowed = CoTrackerOnlineTracker(small_online)
+    windowed.initialize(frames[0], PTS)
+    for f in frames[1:]:
+        windowed.update(f)
+    assert committed is not None and torch.equal(committed, small_online.state.coords)
+
+
+def test_frame_conversion() -> None:
+    bgr = np.zeros((4, 5, 3), np.uint8)
+    bgr[..., 0] = 10  # blue
+    t = frame_to_tensor(bgr)
+    assert t.shape == (3, 4, 5) and t[2].max() == 10 and t[0].max() == 0
+    assert frame_to_tensor(np.full((4, 5), 7, np.uint8)).unique().tolist() == [7.0]
+
+
+def test_stereo_matcher_shapes_and_checks() -> None:
+    torch.manual_seed(0)
+    matcher = CoTrackerStereoMatcher(
+        CoTracker3Offline(model_resolution=SMALL, num_virtual_tracks=FEW).eval()
+    )
+    left, right = _frames(2)
+    result = matcher.match(left, right, PTS)
+    assert result.points_right_xy.shape == (2, 2)
+    assert result.valid.dtype == bool and result.score.shape == (2,)
+    with pytest.raises(ValueError):
+        matcher.match(left, right[:-1], PTS)
+
+
+def test_missing_weights_raise_file_not_found(tmp_path) -> None:
+    with pytest.raises(FileNotFoundError, match="weights download"):
+        make_point_tracker(weights=tmp_path / "scaled_online.pth", device="cpu")

@@ -1,0 +1,65 @@
+"""Checkpoint handling: strict loading, the checksum record, clear errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from tracking.cotracker3 import weights
+from tracking.cotracker3.online import CoTracker3Online
+
+from .parity import FIXTURES
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory) -> Path:
+    """The online fixture weights saved like an official file: wrapped in a ``model`` key."""
+    path = FIXTURES / "online_state_fp16.pt"
+    if not path.is_file():
+        pytest.skip(f"CoTracker3 parity fixtures not available ({path} missing)")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    out = tmp_path_factory.mktemp("src") / "scaled_online.pth"
+    torch.save({"model": {k: v.float() for k, v in state.items()}}, out)
+    return out
+
+
+def test_check_loads_strictly(source: Path) -> None:
+    result = weights.check_weights(source)
+    assert result.kind == "online"
+    assert result.size == source.stat().st_size
+    assert not result.recorded
+
+
+def test_download_records_and_verifies(source: Path, tmp_path: Path) -> None:
+    results = weights.download_weights(tmp_path, ("online",), urls={"online": source.as_uri()})
+    assert [r.recorded for r in results] == [True]
+    assert (tmp_path / weights.MANIFEST).is_file()
+    model = weights.load_model("online", tmp_path / "scaled_online.pth")
+    assert isinstance(model, CoTracker3Online)
+    # A file that no longer matches its record is refused, naming the file.
+    with (tmp_path / "scaled_online.pth").open("ab") as f:
+        f.write(b"\0")
+    with pytest.raises(weights.WeightsError, match=r"scaled_online\.pth.*differ"):
+        weights.check_weights(tmp_path / "scaled_online.pth")
+
+
+def test_wrong_layout_is_refused(source: Path, tmp_path: Path) -> None:
+    state = weights.read_state_dict(source)
+    state.pop("corr_mlp.fc2.bias")
+    bad = tmp_path / "scaled_online.pth"
+    torch.save(state, bad)
+    with pytest.raises(weights.WeightsError, match=r"(?s)scaled_online\.pth.*corr_mlp\.fc2\.bias"):
+        weights.check_weights(bad)
+
+
+def test_missing_file_says_how_to_get_it(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="stereotap weights download") as err:
+        weights.load_model("offline", tmp_path / "scaled_offline.pth")
+    assert weights.URLS["offline"] in str(err.value)
+
+
+def test_default_dir_follows_environment(monkeypatch, tmp_path: Path) -> None:
+    monkeypatch.setenv(weights.ENV_DIR, str(tmp_path))
+    assert weights.default_path("online") == tmp_path / "scaled_online.pth"
