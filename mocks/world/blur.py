@@ -1,12 +1,15 @@
-"""Motion blur as the time average over the exposure, built by repeated halving.
+"""Motion blur as the time average over the exposure: affine halving passes, then a short line fill.
 
 The frame rendered at the first sub-exposure instant is averaged with itself displaced by the image
 motion f(x) over the exposure: pass k averages J(x) and J(x - f(x) / 2^k), so K passes average 2^K
-evenly spaced instants, the sub-exposure average a camera integrates, at log2 of its cost. f comes
-from the real motion (surface points projected at the exposure's start and end) and is fitted by an
-affine field, which holds translation, zoom (motion along the optical axis) and roll of the plate,
-so each pass is one fast cv2.warpAffine. Relief makes the true field deviate from affine by only
-relief/distance (~2 %) of the blur length.
+evenly spaced instants, at log2 of their cost. f comes from the real motion (surface points
+projected at the exposure's start and end) fitted by an affine field, which holds translation, zoom
+(motion along the optical axis) and roll of the plate, so each pass is one cv2.warpAffine; relief
+makes the true field deviate from affine by only relief/distance (~2 %) of the blur length.
+The passes stop once neighbouring instants are at most FILL_MAX_PX apart; one cv2.filter2D with a
+segment of that spacing along the motion at the image centre then joins them into the continuous
+average (a pass costs as much as the fill, so the fill replaces the last two or three passes). Only
+the fill ignores how the field varies over the image: a fraction of a pixel at that length.
 """
 
 from __future__ import annotations
@@ -16,15 +19,16 @@ import math
 import cv2
 import numpy as np
 
-TAP_SPACING_PX = 0.75  # instants closer than this in the image add nothing visible
+MIN_BLUR_PX = 0.75  # motion shorter than this adds nothing visible
+FILL_MAX_PX = 4.0  # longest spacing of the instants that the line fill joins
 MAX_PASSES = 7
 
 
 def passes_for(max_motion_px: float) -> int:
-    """Halving passes needed so neighbouring instants are at most TAP_SPACING_PX apart."""
-    if max_motion_px <= TAP_SPACING_PX:
+    """Halving passes needed so neighbouring instants are at most FILL_MAX_PX apart."""
+    if max_motion_px <= FILL_MAX_PX:
         return 0
-    return min(MAX_PASSES, math.ceil(math.log2(max_motion_px / TAP_SPACING_PX)))
+    return min(MAX_PASSES, math.ceil(math.log2(max_motion_px / FILL_MAX_PX)))
 
 
 def first_instant(passes: int) -> float:
@@ -39,8 +43,29 @@ def fit_affine_flow(points_px: np.ndarray, flow_px: np.ndarray) -> np.ndarray:
     return A.T
 
 
-def motion_blur(image: np.ndarray, flow_affine: np.ndarray, passes: int) -> np.ndarray:
-    """Average `image` (the first instant) along the affine motion field with `passes` halvings."""
+def line_kernel(span_px: np.ndarray) -> np.ndarray:
+    """filter2D kernel averaging a centred segment `span_px` (dx, dy) long, bilinearly rasterised."""
+    span = np.asarray(span_px, dtype=float)
+    n = max(16, math.ceil(8 * float(np.linalg.norm(span))))
+    pts = ((np.arange(n) + 0.5) / n - 0.5)[:, None] * span
+    half = math.ceil(float(np.max(np.abs(pts)))) + 1
+    kernel = np.zeros((2 * half + 1, 2 * half + 1))
+    xy = pts + half
+    x0y0 = np.floor(xy).astype(int)
+    f = xy - x0y0
+    for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
+        w = (f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
+        np.add.at(kernel, (x0y0[:, 1] + dy, x0y0[:, 0] + dx), w)
+    rows, cols = np.nonzero(kernel > 1e-9)
+    r = int(max(np.max(np.abs(rows - half)), np.max(np.abs(cols - half))))
+    kernel = kernel[half - r : half + r + 1, half - r : half + r + 1]
+    return (kernel / kernel.sum()).astype(np.float32)
+
+
+def motion_blur(
+    image: np.ndarray, flow_affine: np.ndarray, passes: int, centre_px: np.ndarray
+) -> np.ndarray:
+    """Average `image` (the first instant) over the motion: `passes` halvings, then the line fill."""
     h, w = image.shape[:2]
     out = image
     for k in range(1, passes + 1):
@@ -51,4 +76,7 @@ def motion_blur(image: np.ndarray, flow_affine: np.ndarray, passes: int) -> np.n
             borderMode=cv2.BORDER_REPLICATE,
         )  # fmt: skip
         out = cv2.addWeighted(out, 0.5, shifted, 0.5, 0.0)
+    fill = flow_affine @ np.array([centre_px[0], centre_px[1], 1.0]) / (1 << passes)
+    if np.linalg.norm(fill) > MIN_BLUR_PX / 2:
+        out = cv2.filter2D(out, -1, line_kernel(fill), borderType=cv2.BORDER_REPLICATE)
     return out

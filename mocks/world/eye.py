@@ -45,7 +45,8 @@ class Eye:
 
     The coarse grid has points at pixel x = STEP_PX * i + (STEP_PX - 1) / 2 for i = -1 .. W/STEP_PX
     (one extra cell each side), so cv2.resize's bilinear upsampling of a coarse array lands exactly on
-    the full-resolution pixels after cropping one cell.
+    the full-resolution pixels after cropping one cell. Per-grid arrays keep the grid's 2D shape, so
+    they can be sampled with cv2.remap and upsampled without reshaping.
     """
 
     def __init__(
@@ -61,16 +62,14 @@ class Eye:
         ys = STEP_PX * np.arange(-1, -(-h // STEP_PX) + 1) + half
         self.grid_shape = (len(ys), len(xs))
         gx, gy = np.meshgrid(xs, ys)
-        self.grid_px = np.column_stack([gx.ravel(), gy.ravel()])
-        norm = undistort_normalized(self.grid_px, K, D)
+        self.grid_px = np.dstack([gx, gy])  # (gh, gw, 2) pixel coordinates of the grid points
+        norm = undistort_normalized(self.grid_px.reshape(-1, 2), K, D)
         rays_eye = np.column_stack([norm, np.ones(len(norm))])
         # X_eye = R X_ref + T  =>  rays in the reference frame are R^T d, from centre -R^T T.
-        self.rays = rays_eye @ self.R
+        self.rays = (rays_eye @ self.R).astype(np.float32).reshape(*self.grid_shape, 3)
         self.centre = -self.R.T @ self.tvec
         r = np.hypot((gx - K[0, 2]) / (w / 2), (gy - K[1, 2]) / (h / 2)) / np.sqrt(2)
-        self.radius = r.astype(np.float32).ravel()  # 0 at the principal point, ~1 in the corners
-        ix, iy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-        self.identity = np.dstack([ix, iy])
+        self.radius = r.astype(np.float32)  # 0 at the principal point, ~1 in the corners
 
     def upsample(self, coarse: np.ndarray) -> np.ndarray:
         """Bilinear interpolation of a coarse-grid array (grid shape [, C]) to full resolution."""
