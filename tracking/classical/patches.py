@@ -23,22 +23,20 @@ def parabola_peak(values: np.ndarray, index: int) -> float:
     den = a - 2.0 * b + c
     if den >= 0.0:
         return 0.0
-    return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
+    return min(max(0.5 * (a - c) / den, -0.5), 0.5)
 
 
-def row_zncc(
-    template_img: np.ndarray,
-    search_img: np.ndarray,
-    x: float,
-    y: float,
-    x_lo: float,
-    n_steps: int,
-    radius: int,
-) -> np.ndarray:
-    """ZNCC of the patch at (x, y) in `template_img` against patches centred at
-    (x_lo + k, y), k = 0..n_steps-1, in `search_img` (both float32 grey)."""
-    size = 2 * radius + 1
-    tpl = cv2.getRectSubPix(template_img, (size, size), (x, y))
-    width = n_steps + 2 * radius
-    strip = cv2.getRectSubPix(search_img, (width, size), (x_lo + 0.5 * (n_steps - 1), y))
-    return cv2.matchTemplate(strip, tpl, cv2.TM_CCOEFF_NORMED)[0]
+def parabola_offsets(curves: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """`parabola_peak` for each row of `curves` (N, M) at its peak index k (N,); rows may be
+    padded with -inf past their end."""
+    n, m = curves.shape
+    rows = np.arange(n)
+    inner = (k > 0) & (k < m - 1)
+    a = curves[rows, np.clip(k - 1, 0, m - 1)]
+    b = curves[rows, k]
+    c = curves[rows, np.clip(k + 1, 0, m - 1)]
+    inner &= np.isfinite(a) & np.isfinite(c)
+    den = np.where(inner, a - 2.0 * b + c, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        off = np.where(den < 0, 0.5 * (a - c) / np.where(den < 0, den, -1.0), 0.0)
+    return np.clip(np.where(inner, off, 0.0), -0.5, 0.5)

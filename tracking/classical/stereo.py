@@ -9,7 +9,8 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from tracking.classical.patches import parabola_peak, row_zncc, to_grey
+from tracking.classical.patches import parabola_offsets, to_grey
+from tracking.classical.zncc import row_zncc_batch
 from tracking.interfaces import StereoResult, check_pair, check_points
 
 WindowMode = Literal["centred", "fallback", "best"]
@@ -24,14 +25,6 @@ def window_offsets(radius: int, shifted: bool) -> np.ndarray:
         return np.zeros((1, 2))
     s = float(radius)
     return np.array([[0.0, 0.0], [-s, -s], [s, -s], [-s, s], [s, s]])
-
-
-@dataclass
-class _Peak:
-    x: float
-    score: float
-    offset: np.ndarray
-    interior: bool
 
 
 @dataclass
@@ -108,60 +101,59 @@ class EpipolarMatcher:
         offsets = window_offsets(self.patch_radius, shifted)
         n = len(pts)
         out = np.full((n, 2), np.nan)
-        score = np.zeros(n)
-        valid = np.zeros(n, dtype=bool)
-        used = np.zeros((n, 2))
-        for i, (x, y) in enumerate(pts):
-            d_hi = min(d_max[i], x)
-            peak = self._search(left32, right32, x, y, x - d_hi, d_hi - d_min[i], offsets)
-            if peak is None:
-                continue
-            out[i] = (peak.x, y)
-            score[i] = peak.score
-            used[i] = peak.offset
-            valid[i] = peak.score >= self.min_score and peak.interior
+        d_hi = np.minimum(d_max, pts[:, 0])
+        x_r, score, used, interior = self._search(
+            left32, right32, pts, pts[:, 0] - d_hi, d_hi - d_min, offsets
+        )
+        valid = np.isfinite(x_r) & (score >= self.min_score) & interior
+        found = np.isfinite(x_r)
+        out[found] = np.column_stack([x_r, pts[:, 1]])[found]
         if self.refine_lk and np.any(valid):
             out[valid] = self._refine(left8, right8, pts[valid], out[valid], used[valid])
-        for i in np.flatnonzero(valid):
-            d_hi = min(d_max[i], width - 1 - out[i, 0])
-            x_lo = out[i, 0] + d_min[i]
-            back = self._search(
-                right32, left32, out[i, 0], out[i, 1], x_lo, d_hi - d_min[i], offsets
+        idx = np.flatnonzero(valid)
+        if len(idx):
+            back_hi = np.minimum(d_max[idx], width - 1 - out[idx, 0])
+            x_back, _, _, _ = self._search(
+                right32, left32, out[idx], out[idx, 0] + d_min[idx], back_hi - d_min[idx], offsets
             )
-            valid[i] = back is not None and abs(back.x - pts[i, 0]) <= self.lr_tolerance_px
-        return out, score, valid
+            valid[idx] = np.abs(x_back - pts[idx, 0]) <= self.lr_tolerance_px
+        return out, np.where(np.isfinite(score), score, 0.0), valid
 
     def _search(
         self,
         src32: np.ndarray,
         dst32: np.ndarray,
-        x: float,
-        y: float,
-        x_lo: float,
-        span: float,
+        pts: np.ndarray,
+        x_lo: np.ndarray,
+        span: np.ndarray,
         offsets: np.ndarray,
-    ) -> _Peak | None:
-        """Best ZNCC peak for the patch at (x, y) of `src32` among dst columns x_lo..x_lo+span."""
-        if span < 0:
-            return None
-        r = self.patch_radius
-        size = 2 * r + 1
-        n_steps = int(np.floor(span)) + 1
-        best: _Peak | None = None
-        for ox, oy in offsets:
-            tpl = cv2.getRectSubPix(src32, (size, size), (float(x + ox), float(y + oy)))
-            if float(tpl.std()) < self.min_patch_std:
-                continue
-            scores = row_zncc(src32, dst32, x + ox, y + oy, x_lo + ox, n_steps, r)
-            k = int(np.argmax(scores))
-            if best is None or scores[k] > best.score:
-                best = _Peak(
-                    x=x_lo + k + parabola_peak(scores, k),
-                    score=float(scores[k]),
-                    offset=np.array([ox, oy]),
-                    interior=0 < k < n_steps - 1 or n_steps == 1,
-                )
-        return best
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Best ZNCC peak of each patch at `pts` of `src32` among dst columns x_lo..x_lo+span
+        on the same row, over the window offsets: (x, score, offset, peak inside the range);
+        x is nan where no textured window or no range exists."""
+        n = len(pts)
+        best_x = np.full(n, np.nan)
+        best_score = np.full(n, -np.inf)
+        best_offset = np.zeros((n, 2))
+        interior = np.zeros(n, dtype=bool)
+        ok = span >= 0
+        if not np.any(ok):
+            return best_x, best_score, best_offset, interior
+        idx = np.flatnonzero(ok)
+        steps = np.floor(span[idx]).astype(int) + 1
+        for off in offsets:
+            curves, tpl_std = row_zncc_batch(
+                src32, dst32, pts[idx] + off, x_lo[idx] + off[0], steps, self.patch_radius
+            )
+            k = np.argmax(curves, axis=1)
+            peak = curves[np.arange(len(idx)), k]
+            better = (tpl_std >= self.min_patch_std) & (peak > best_score[idx])
+            sel = idx[better]
+            best_score[sel] = peak[better]
+            best_x[sel] = x_lo[sel] + k[better] + parabola_offsets(curves[better], k[better])
+            best_offset[sel] = off
+            interior[sel] = ((k > 0) & (k < steps - 1) | (steps == 1))[better]
+        return best_x, best_score, best_offset, interior
 
     def _refine(
         self,

@@ -51,13 +51,13 @@ class LKTracker:
     fb_threshold_px: float = 1.0
     anchor: bool = True
     anchor_refine_px: int = 3
+    anchor_near_px: int = 6
     anchor_search_px: int = 32
     anchor_patch_px: int = 32
     min_anchor_score: float = 0.5
     latency_frames: int = 0
-    _template: np.ndarray | None = field(default=None, repr=False)
-    _template_pts: np.ndarray | None = field(default=None, repr=False)
-    _template_half: np.ndarray | None = field(default=None, repr=False)
+    _patches: np.ndarray | None = field(default=None, repr=False)
+    _half_patches: np.ndarray | None = field(default=None, repr=False)
     _prev: np.ndarray | None = field(default=None, repr=False)
     _pts: np.ndarray | None = field(default=None, repr=False)
     _velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
@@ -67,10 +67,16 @@ class LKTracker:
         """Start tracking `points_xy` (pixels of `frame`)."""
         pts = check_points(points_xy, frame.shape, "query points")
         grey = to_grey(frame)
-        self._template = grey.copy()
-        self._template_half = cv2.pyrDown(grey)
-        self._template_pts = pts.copy()
-        self._prev = self._template
+        s = self.anchor_patch_px | 1
+        half = cv2.pyrDown(grey)
+        hs = (self.anchor_patch_px // 2) | 1
+        self._patches = np.stack(
+            [cv2.getRectSubPix(grey, (s, s), (float(x), float(y))) for x, y in pts]
+        )
+        self._half_patches = np.stack(
+            [cv2.getRectSubPix(half, (hs, hs), (float(x) / 2, float(y) / 2)) for x, y in pts]
+        )
+        self._prev = grey.copy()
         self._pts = pts.copy()
         self._velocity = np.zeros_like(pts)
         self._index = 0
@@ -158,33 +164,53 @@ class LKTracker:
     def _anchor(
         self, grey: np.ndarray, pts: np.ndarray, ok: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Re-find each point's first-frame patch near its estimate: coarse ZNCC at half
-        resolution over `anchor_search_px`, then sub-pixel ZNCC at full resolution.
-        ZNCC ignores gain and offset, so shading changes with distance do not bias it."""
-        assert self._template is not None and self._template_pts is not None
-        coarse, zncc = self._relocate(grey, pts)
-        s = self.anchor_patch_px | 1
-        r = self.anchor_refine_px
+        """Re-find each point's first-frame patch near its estimate: sub-pixel ZNCC within
+        `anchor_near_px` where LK held, else (or when that fails) a coarse ZNCC search at half
+        resolution over `anchor_search_px` first. ZNCC ignores gain and offset, so shading
+        changes with distance do not bias it."""
         out = pts.copy()
-        held = zncc >= self.min_anchor_score
-        for i in np.flatnonzero(held):
-            tp, c = self._template_pts[i], coarse[i]
-            tpl = cv2.getRectSubPix(self._template, (s, s), (float(tp[0]), float(tp[1])))
-            search = cv2.getRectSubPix(grey, (s + 2 * r, s + 2 * r), (float(c[0]), float(c[1])))
-            res = cv2.matchTemplate(search, tpl, cv2.TM_CCOEFF_NORMED)
+        held = np.zeros(len(pts), dtype=bool)
+        near = np.flatnonzero(ok)
+        out[near], held[near] = self._fine(grey, pts[near], near, self.anchor_near_px)
+        far = np.flatnonzero(~held)
+        if len(far):
+            coarse, zncc = self._relocate(grey, pts[far], far)
+            fine, fine_ok = self._fine(grey, coarse, far, self.anchor_refine_px)
+            fine_ok &= zncc >= self.min_anchor_score
+            out[far[fine_ok]] = fine[fine_ok]
+            held[far] = fine_ok
+        return np.where(held[:, None], out, pts), held
+
+    def _fine(
+        self, grey: np.ndarray, pts: np.ndarray, idx: np.ndarray, radius: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Sub-pixel ZNCC peak of the first-frame patches `idx` within `radius` of `pts`."""
+        assert self._patches is not None
+        s = self._patches.shape[1]
+        out = pts.copy()
+        good = np.zeros(len(pts), dtype=bool)
+        for k, (i, c) in enumerate(zip(idx, pts, strict=True)):
+            size = (s + 2 * radius, s + 2 * radius)
+            search = cv2.getRectSubPix(grey, size, (float(c[0]), float(c[1])))
+            res = cv2.matchTemplate(search, self._patches[i], cv2.TM_CCOEFF_NORMED)
             iy, ix = np.unravel_index(int(np.argmax(res)), res.shape)
-            if not (0 < ix < 2 * r and 0 < iy < 2 * r):
-                held[i] = False
+            if not (0 < ix < 2 * radius and 0 < iy < 2 * radius):
+                continue
+            if res[iy, ix] < self.min_anchor_score:
                 continue
             dx, dy = parabola_peak(res[iy], ix), parabola_peak(res[:, ix], iy)
-            out[i] = c + np.array([ix - r + dx, iy - r + dy])
-        return out, held
+            out[k] = c + np.array([ix - radius + dx, iy - radius + dy])
+            good[k] = True
+        return out, good
 
-    def _relocate(self, grey: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Best ZNCC match of each first-frame patch within `anchor_search_px` of `pts`."""
-        assert self._template_half is not None and self._template_pts is not None
+    def _relocate(
+        self, grey: np.ndarray, pts: np.ndarray, idx: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Best ZNCC match of the first-frame patches `idx` within `anchor_search_px` of `pts`,
+        searched at half resolution."""
+        assert self._half_patches is not None
         r = max(self.anchor_search_px // 2, 1)
-        s = (self.anchor_patch_px // 2) | 1
+        s = self._half_patches.shape[1]
         margin = 2 * (r + s) + 4
         lo = 2 * np.floor((pts.min(axis=0) - margin) / 2)
         hi = pts.max(axis=0) + margin
@@ -195,8 +221,8 @@ class LKTracker:
         half = cv2.pyrDown(crop)
         out = pts.copy()
         score = np.zeros(len(pts))
-        for i, (tp, p) in enumerate(zip(self._template_pts, pts, strict=True)):
-            tpl = cv2.getRectSubPix(self._template_half, (s, s), (tp[0] / 2, tp[1] / 2))
+        for i, (j, p) in enumerate(zip(idx, pts, strict=True)):
+            tpl = self._half_patches[j]
             c = (p - lo) / 2
             search = cv2.getRectSubPix(half, (s + 2 * r, s + 2 * r), (c[0], c[1]))
             res = cv2.matchTemplate(search, tpl, cv2.TM_CCOEFF_NORMED)
