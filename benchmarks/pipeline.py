@@ -10,6 +10,7 @@ p50/p95 per-pair latency and the median of each stage, for a 3x3 and a 10x10 que
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -50,12 +51,13 @@ def run(world: StereoWorld, frames: list[StereoFrame], grid: int, backend: str) 
     tracker = Tracker3D(geometry, make_point_tracker(backend), make_stereo_matcher(backend))
     queries = grid_points(centre_template(frames[0].left.shape, 100), grid)
     tracker.initialize(frames[0], queries)
-    per_pair, stages, inliers = [], {}, []
+    per_pair, cpu, stages, inliers = [], [], {}, []
     t_start = time.perf_counter()
     for frame in frames[1:]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         samples = tracker.update(frame)
         per_pair.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         for s in samples:
             inliers.append(s.n_inliers)
             for k, v in s.latency_s.items():
@@ -67,6 +69,7 @@ def run(world: StereoWorld, frames: list[StereoFrame], grid: int, backend: str) 
         "pairs_per_s": (len(frames) - 1) / wall,
         "p50_ms": 1e3 * float(np.percentile(per_pair, 50)),
         "p95_ms": 1e3 * float(np.percentile(per_pair, 95)),
+        "cpu_ms": 1e3 * float(np.median(cpu)),
         "min_inliers": float(min(inliers)),
     }
     out.update({f"{k}_p50_ms": 1e3 * float(np.median(v)) for k, v in stages.items()})
@@ -85,6 +88,7 @@ def main() -> None:
     world, frames = render(args.frames, args.speed)
     h, w = frames[0].left.shape[:2]
     print(f"rendered {len(frames)} pairs of {w}x{h} in {time.perf_counter() - t0:.1f} s")
+    print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} (wall times include it)")
     for grid in (3, 10):
         best = max(
             (run(world, frames, grid, args.backend) for _ in range(args.repeats)),
@@ -96,6 +100,7 @@ def main() -> None:
         print(
             f"{grid}x{grid} points: {best['pairs_per_s']:.1f} pairs/s, "
             f"p50 {best['p50_ms']:.1f} ms, p95 {best['p95_ms']:.1f} ms, "
+            f"CPU {best['cpu_ms']:.1f} ms/pair, "
             f"min inliers {best['min_inliers']:.0f}/{grid * grid}; stage p50 ms: {stage_text}"
         )
 
