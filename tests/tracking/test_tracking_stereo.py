@@ -79,6 +79,7 @@ def motorcycle() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 
 
 def test_motorcycle_sparse_matcher_beats_sgbm(motorcycle) -> None:
+    """Not yet the 93 % within 1 px the issue asks for: see the printed figures."""
     left, right, disp, textured = motorcycle
     sgbm = cv2.StereoSGBM_create(
         minDisparity=0, numDisparities=64, blockSize=5, P1=8 * 3 * 25, P2=32 * 3 * 25,
@@ -93,9 +94,9 @@ def test_motorcycle_sparse_matcher_beats_sgbm(motorcycle) -> None:
     ys, xs = np.nonzero(textured)
     pick = np.random.default_rng(0).choice(len(xs), 600, replace=False)
     pts = np.column_stack([xs[pick], ys[pick]]).astype(np.float64)
-    res = EpipolarMatcher(patch_radius=5, max_disparity_px=64, windows="best").match(
-        left, right, pts
-    )
+    res = EpipolarMatcher(
+        patch_radius=3, max_disparity_px=64, windows="best", fill_occlusions=True
+    ).match(left, right, pts)
     err = np.abs(pts[:, 0] - res.points_right_xy[:, 0] - disp[ys[pick], xs[pick]])
     answered_rate = float(np.mean(np.isfinite(err)))
     within_1 = float(np.mean(err <= 1.0))
@@ -108,4 +109,26 @@ def test_motorcycle_sparse_matcher_beats_sgbm(motorcycle) -> None:
     )
     assert 0.8 < sgbm_answer_rate < 0.97 and 0.8 < sgbm_within_1 < 0.95  # the baseline holds
     assert answered_rate == 1.0
-    assert within_1 > sgbm_all_within_1 - 0.1
+    assert within_1 > sgbm_all_within_1 + 0.05  # better than SGBM over all the points
+    assert valid_within_1 > sgbm_within_1  # and its confident answers beat SGBM's answers
+
+
+def test_occluded_points_are_filled_from_the_background() -> None:
+    rng = np.random.default_rng(5)
+    back = cv2.GaussianBlur((rng.random((120, 400)) * 255).astype(np.uint8), (0, 0), 1.0)
+    front = cv2.GaussianBlur((rng.random((120, 100)) * 255).astype(np.uint8), (0, 0), 1.0)
+    left = back.copy()
+    left[:, 150:250] = front
+    right = shifted(back, -20.0, 0.0)
+    right[:, 110:210] = front  # the nearer square moves 40 px and hides left columns 130..150
+    pts = np.array([[140.0, 60.0], [100.0, 60.0], [200.0, 60.0]])
+    plain = EpipolarMatcher(patch_radius=3, max_disparity_px=60, windows="best").match(
+        left, right, pts
+    )
+    assert not plain.valid[0] and plain.valid[1:].all()
+    filled = EpipolarMatcher(
+        patch_radius=3, max_disparity_px=60, windows="best", fill_occlusions=True
+    ).match(left, right, pts)
+    d = pts[:, 0] - filled.points_right_xy[:, 0]
+    assert filled.valid.tolist() == plain.valid.tolist()
+    assert np.allclose(d, [20.0, 20.0, 40.0], atol=0.2)

@@ -37,6 +37,8 @@ class EpipolarMatcher:
     `windows`: "centred" uses the window centred on the point; "best" the best of it and four
     corner-shifted ones (robust at depth edges and next to saturated or flat areas, 5x the cost);
     "fallback" tries the centred one first and the shifted ones only where it fails.
+    With `fill_occlusions`, points left without a consistent match still get an answer (kept
+    `valid` False) from their consistent neighbours on the row, within `fill_reach_px`.
     """
 
     patch_radius: int = 12
@@ -48,6 +50,8 @@ class EpipolarMatcher:
     refine_lk: bool = True
     max_refine_shift_px: float = 1.0
     min_patch_std: float = 1.0
+    fill_occlusions: bool = False
+    fill_reach_px: int = 30
 
     def match(self, left: np.ndarray, right: np.ndarray, points_xy: np.ndarray) -> StereoResult:
         """Match `points_xy` (left rectified pixels) into the right image."""
@@ -85,7 +89,40 @@ class EpipolarMatcher:
             todo = todo[~v]
             if len(todo) == 0:
                 break
+        if self.fill_occlusions and len(todo):
+            out[todo] = self._fill(images, pts[todo], d_min[todo], d_max[todo], out[todo])
         return StereoResult(points_right_xy=out, score=score, valid=valid)
+
+    def _fill(
+        self,
+        images: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+        pts: np.ndarray,
+        d_min: np.ndarray,
+        d_max: np.ndarray,
+        current: np.ndarray,
+    ) -> np.ndarray:
+        """Answers for points without a consistent match (mostly ones the right camera cannot
+        see): the smaller disparity of the nearest consistent points left and right on the row,
+        the usual occlusion fill, since what hides a point is nearer than it."""
+        width = images[0].shape[1]
+        steps = np.arange(2, self.fill_reach_px + 1, 2, dtype=np.float64)
+        owner = np.repeat(np.arange(len(pts)), 2 * len(steps))
+        dx = np.tile(np.concatenate([-steps, steps]), len(pts))
+        probe = np.column_stack([pts[owner, 0] + dx, pts[owner, 1]])
+        inside = (probe[:, 0] >= 0) & (probe[:, 0] <= width - 1)
+        owner, dx, probe = owner[inside], dx[inside], probe[inside]
+        o, _, v = self._match(images, probe, d_min[owner], d_max[owner], shifted=True)
+        disparity = probe[:, 0] - o[:, 0]
+        out = current.copy()
+        for i in range(len(pts)):
+            nearest = []
+            for side in (dx < 0, dx > 0):
+                sel = np.flatnonzero((owner == i) & side & v)
+                if len(sel):
+                    nearest.append(disparity[sel[np.argmin(np.abs(dx[sel]))]])
+            if nearest:
+                out[i] = (pts[i, 0] - min(nearest), pts[i, 1])
+        return out
 
     def _match(
         self,

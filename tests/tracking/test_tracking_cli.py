@@ -1,0 +1,175 @@
+"""`stereotap stereo-match`, `track2d` and `track` on files, and their one-line errors."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from tracking_scenes import paper_error_mm, sequence, shifted, texture
+from typer.testing import CliRunner
+
+from lab.cli import app
+
+
+def _points(path: Path, pts: list[tuple[float, float]]) -> Path:
+    path.write_text("x,y\n" + "".join(f"{x},{y}\n" for x, y in pts))
+    return path
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _invoke(*args: str):
+    return CliRunner().invoke(app, list(args))
+
+
+def test_stereo_match_writes_the_right_points(tmp_path: Path) -> None:
+    left = texture((200, 320), seed=11)
+    cv2.imwrite(str(tmp_path / "l.png"), left)
+    cv2.imwrite(str(tmp_path / "r.png"), shifted(left, -23.5, 0.0))
+    pts = _points(tmp_path / "in.csv", [(100, 60), (150.5, 120), (250, 150)])
+    res = _invoke(
+        "stereo-match", str(tmp_path / "l.png"), str(tmp_path / "r.png"),
+        "--points", str(pts), "--out", str(tmp_path / "out.csv"),
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    rows = _rows(tmp_path / "out.csv")
+    assert list(rows[0]) == ["x", "y", "x_right", "y_right", "score"]
+    for row in rows:
+        assert abs(float(row["x"]) - float(row["x_right"]) - 23.5) < 0.1
+        assert abs(float(row["y_right"]) - float(row["y"])) < 0.1
+
+
+def test_track2d_on_a_folder_of_images(tmp_path: Path) -> None:
+    base = texture((240, 320), seed=12)
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for k in range(6):
+        cv2.imwrite(str(frames / f"f{k:03d}.png"), shifted(base, 2.5 * k, -1.5 * k))
+    pts = _points(tmp_path / "in.csv", [(100, 100), (200, 150)])
+    res = _invoke("track2d", str(frames), "--points", str(pts), "--out", str(tmp_path / "o.csv"))
+    assert res.exit_code == 0, res.output
+    rows = _rows(tmp_path / "o.csv")
+    assert list(rows[0]) == ["frame", "point", "x", "y", "visible", "score"]
+    assert len(rows) == 12
+    last = [r for r in rows if r["frame"] == "5"]
+    assert abs(float(last[0]["x"]) - 112.5) < 0.2 and abs(float(last[1]["y"]) - 142.5) < 0.2
+    assert all(r["visible"] == "1" for r in rows)
+
+
+def test_track2d_on_a_video(tmp_path: Path) -> None:
+    base = cv2.cvtColor(texture((240, 320), seed=13), cv2.COLOR_GRAY2BGR)
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30, (320, 240))
+    for k in range(5):
+        writer.write(shifted(base, 3.0 * k, 0.0))
+    writer.release()
+    pts = _points(tmp_path / "in.csv", [(120, 120)])
+    res = _invoke("track2d", str(video), "--points", str(pts), "--out", str(tmp_path / "o.csv"))
+    assert res.exit_code == 0, res.output
+    rows = _rows(tmp_path / "o.csv")
+    assert len(rows) == 5 and abs(float(rows[-1]["x"]) - 132.0) < 0.5
+
+
+@pytest.mark.slow
+def test_track_on_a_rendered_sequence(tmp_path: Path) -> None:
+    seq = sequence("xyz", 50.0, 0.6)
+    folder = tmp_path / "seq"
+    folder.mkdir()
+    for k, frame in enumerate(seq.frames[:10]):
+        cv2.imwrite(str(folder / f"left_{k:05d}.png"), frame.left)
+        cv2.imwrite(str(folder / f"right_{k:05d}.png"), frame.right)
+    seq.world.calibration.save(tmp_path / "stereo.yaml")
+    res = _invoke(
+        "track",
+        str(folder),
+        "--calib",
+        str(tmp_path / "stereo.yaml"),
+        "--out",
+        str(tmp_path / "t.csv"),
+    )
+    assert res.exit_code == 0, res.output
+    rows = _rows(tmp_path / "t.csv")
+    assert [int(r["frame"]) for r in rows] == list(range(10))
+    tracked = np.array([[float(r[k]) for k in ("x_mm", "y_mm", "z_mm")] for r in rows])
+    truth = seq.truth_cam_mm[:10]
+    assert paper_error_mm(tracked, truth, seq.world.truth.T_robot_cam, seq.axes) < 0.5
+
+
+def _one_line_error(res) -> str:
+    assert res.exit_code == 2
+    lines = [line for line in res.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), res.output
+    return lines[0]
+
+
+def test_bad_input_exits_non_zero_with_one_line(tmp_path: Path) -> None:
+    img = texture((100, 150), seed=14)
+    cv2.imwrite(str(tmp_path / "a.png"), img)
+    cv2.imwrite(str(tmp_path / "small.png"), img[:80])
+    good = _points(tmp_path / "good.csv", [(50, 50)])
+    outside = _points(tmp_path / "outside.csv", [(50, 50), (400, 20)])
+    empty = tmp_path / "empty.csv"
+    empty.write_text("x,y\n")
+    a, small, out = str(tmp_path / "a.png"), str(tmp_path / "small.png"), str(tmp_path / "o.csv")
+
+    assert "outside" in _one_line_error(
+        _invoke("stereo-match", a, a, "--points", str(outside), "--out", out)
+    )
+    assert "no points" in _one_line_error(
+        _invoke("stereo-match", a, a, "--points", str(empty), "--out", out)
+    )
+    assert "differ in size" in _one_line_error(
+        _invoke("stereo-match", a, small, "--points", str(good), "--out", out)
+    )
+    assert "not found" in _one_line_error(
+        _invoke("stereo-match", a, a, "--points", str(tmp_path / "nope.csv"), "--out", out)
+    )
+    assert "not a readable image" in _one_line_error(
+        _invoke("stereo-match", a, str(good), "--points", str(good), "--out", out)
+    )
+    assert "unknown tracking backend" in _one_line_error(
+        _invoke("stereo-match", a, a, "--points", str(good), "--out", out, "--backend", "nope")
+    )
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    cv2.imwrite(str(frames / "0.png"), img)
+    cv2.imwrite(str(frames / "1.png"), img[:80])
+    assert "frame sizes differ" in _one_line_error(
+        _invoke("track2d", str(frames), "--points", str(good), "--out", out)
+    )
+    assert "outside" in _one_line_error(
+        _invoke("track2d", str(frames), "--points", str(outside), "--out", out)
+    )
+    assert "no such video file or folder" in _one_line_error(
+        _invoke("track2d", str(tmp_path / "nothing"), "--points", str(good), "--out", out)
+    )
+    (tmp_path / "empty").mkdir()
+    assert "no images" in _one_line_error(
+        _invoke("track2d", str(tmp_path / "empty"), "--points", str(good), "--out", out)
+    )
+    assert not (tmp_path / "o.csv").exists()
+
+
+def test_track_bad_input(tmp_path: Path) -> None:
+    seq_dir = tmp_path / "seq"
+    seq_dir.mkdir()
+    out = str(tmp_path / "t.csv")
+    assert "calibration file not found" in _one_line_error(
+        _invoke("track", str(seq_dir), "--calib", str(tmp_path / "none.yaml"), "--out", out)
+    )
+    sequence("xyz", 50.0, 0.6).world.calibration.save(tmp_path / "stereo.yaml")
+    assert "left_*/right_*" in _one_line_error(
+        _invoke("track", str(seq_dir), "--calib", str(tmp_path / "stereo.yaml"), "--out", out)
+    )
+    img = texture((540, 960), seed=15)
+    cv2.imwrite(str(seq_dir / "left_0.png"), img)
+    cv2.imwrite(str(seq_dir / "right_0.png"), img)
+    assert "calibration is for 1920x1080" in _one_line_error(
+        _invoke("track", str(seq_dir), "--calib", str(tmp_path / "stereo.yaml"), "--out", out)
+    )
