@@ -227,7 +227,8 @@ class Tracker3D:
             "fuse_s": t3 - t2,
             "total_s": t3 - arrived_s,
         }
-        self._arrivals[frame.meta.seq] = arrived_s
+        if self._smoother is not None:
+            self._arrivals[frame.meta.seq] = arrived_s
         return TrackSample(
             frame_seq=frame.meta.seq,
             t_s=frame.meta.t_s,
