@@ -3,7 +3,8 @@
 Closed loop: the frames show wherever the (mock) robot really was when the frame was exposed.
 Runs in real time at the configured fps, or on a simulated clock as fast as rendering allows.
 With `keep_every_frame`, a renderer slower than the frame rate delivers every exposure late instead
-of losing frames (the poses come from the robot's history, so the images are still exact).
+of losing frames while the reader keeps reading (the poses come from the robot's history, so the
+images are still exact); a reader that stays away longer than `away_s` resumes at the present.
 Fault switches: dropped frames, timestamp jitter, left/right skew and capture latency (a frame
 is stamped `latency_s` after its exposure, as a real grabber does). Frames go through the same
 StereoPairer as the real cameras.
@@ -65,9 +66,12 @@ class MockStereoCamera:
         tolerance_s: float | None = None,
         seed: int = 0,
         keep_every_frame: bool = False,
+        away_s: float = 0.25,
     ) -> None:
         self.fps = fps
         self.keep_every_frame = keep_every_frame
+        self.away_s = away_s
+        self._last_read_s = -float("inf")
         self.faults = faults or CameraFaults()
         self.simulated = simulated
         self._renderer = renderer
@@ -109,7 +113,8 @@ class MockStereoCamera:
         if self._closed:
             raise NoFramesError("camera closed")
         timeout_s = 1.0 if timeout_s is None else timeout_s
-        if not self.simulated and not self.keep_every_frame:
+        away = time.monotonic() - self._last_read_s > self.away_s
+        if not self.simulated and (not self.keep_every_frame or away):
             self._skip_missed_ticks()
         start = self._t0_s + self._tick / self.fps
         while not self._pending:
@@ -121,6 +126,7 @@ class MockStereoCamera:
                 if not self.simulated:
                     time.sleep(max(frame.t_s - time.monotonic(), 0.0))
                 self._pending.extend(self._pairer.push(side, frame))  # type: ignore[arg-type]
+        self._last_read_s = time.monotonic()
         return self._pending.pop(0)
 
     def _skip_missed_ticks(self) -> None:

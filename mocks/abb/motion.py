@@ -11,7 +11,6 @@ import bisect
 import logging
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -60,9 +59,10 @@ class MotionSystem:
         self._q = np.asarray(q0_rad, dtype=float).copy()
         self._plan: _Plan | None = None
         self.egm: EgmState | None = None
-        self._history: deque[tuple[float, np.ndarray, np.ndarray]] = deque(
-            maxlen=int(history_s / period_s)
-        )
+        # Pose history as parallel lists (bisect needs no copy); trimmed by half when full.
+        self._history_len = int(history_s / period_s)
+        self._hist_t: list[float] = []
+        self._hist_pose: list[tuple[np.ndarray, np.ndarray]] = []
         self._listeners: list[Callable[[float], None]] = []
         self._pre_listeners: list[Callable[[float], None]] = []
         self._stop = threading.Event()
@@ -127,14 +127,14 @@ class MotionSystem:
     def actual_pose_at(self, t_s: float) -> Pose:
         """The TCP pose at host-monotonic time `t_s`, interpolated from the history (clamped)."""
         with self._lock:
-            hist = list(self._history)
-        times = [h[0] for h in hist]
-        i = bisect.bisect_left(times, t_s)
-        if i <= 0:
-            return Pose.from_position(hist[0][1], tuple(hist[0][2]))
-        if i >= len(hist):
-            return Pose.from_position(hist[-1][1], tuple(hist[-1][2]))
-        (ta, pa, qa), (tb, pb, qb) = hist[i - 1], hist[i]
+            times, poses = self._hist_t, self._hist_pose
+            i = bisect.bisect_left(times, t_s)
+            if i <= 0:
+                return Pose.from_position(poses[0][0], tuple(poses[0][1]))
+            if i >= len(times):
+                return Pose.from_position(poses[-1][0], tuple(poses[-1][1]))
+            ta, (pa, qa) = times[i - 1], poses[i - 1]
+            tb, (pb, qb) = times[i], poses[i]
         w = (t_s - ta) / max(tb - ta, 1e-12)
         if float(qa @ qb) < 0:
             qb = -qb
@@ -143,7 +143,12 @@ class MotionSystem:
 
     def _record(self, t_s: float) -> None:
         pose = kin.forward_pose(self._q)
-        self._history.append((t_s, pose.position, np.asarray(pose.quat_wxyz)))
+        with self._lock:
+            self._hist_t.append(t_s)
+            self._hist_pose.append((pose.position, np.asarray(pose.quat_wxyz)))
+            if len(self._hist_t) > 2 * self._history_len:
+                del self._hist_t[: self._history_len]
+                del self._hist_pose[: self._history_len]
 
     # --- commands from the RAPID stand-in ---------------------------------------------------
     def move_linear(self, T_target: np.ndarray, v_tcp_mm_s: float, v_ori_deg_s: float) -> None:
