@@ -14,6 +14,7 @@ from tracking.cotracker3.backends import (
 )
 from tracking.cotracker3.offline import CoTracker3Offline
 from tracking.cotracker3.online import CoTracker3Online
+from tracking.cotracker3.predictor import OfflinePredictor, OnlinePredictor
 from tracking.interfaces import PointTracker, StereoMatcher
 
 SMALL = (32, 48)  # a small model resolution and few virtual tracks keep these tests quick
@@ -99,3 +100,18 @@ def test_stereo_matcher_shapes_and_checks() -> None:
 def test_missing_weights_raise_file_not_found(tmp_path) -> None:
     with pytest.raises(FileNotFoundError, match="weights download"):
         make_point_tracker(weights=tmp_path / "scaled_online.pth", device="cpu")
+
+
+def test_online_predictor_needs_start(small_online) -> None:
+    with pytest.raises(RuntimeError, match="start"):
+        OnlinePredictor(small_online).step(torch.zeros(1, 16, 3, 32, 48))
+
+
+def test_autocast_path_runs() -> None:
+    """The bf16 autocast path (meant for CUDA) runs end to end here on CPU and returns float32."""
+    torch.manual_seed(0)
+    model = CoTracker3Offline(model_resolution=SMALL, num_virtual_tracks=FEW).eval()
+    video = torch.from_numpy(np.stack(_frames(2))).permute(0, 3, 1, 2).float()[None]
+    queries = torch.tensor([[[0.0, 20.0, 15.0]]])
+    pred = OfflinePredictor(model, amp_dtype=torch.bfloat16)(video, queries)
+    assert pred.tracks.dtype == torch.float32 and torch.isfinite(pred.tracks).all()

@@ -140,8 +140,7 @@ class CoTrackerOnlineTracker:
         return self._results(self._count)
 
     def _push(self, frame: np.ndarray) -> None:
-        device = self.predictor.queries.device if self.predictor.queries is not None else "cpu"
-        t = frame_to_tensor(frame).to(device, self.predictor.dtype)
+        t = frame_to_tensor(frame).to(self.predictor.device, self.predictor.dtype)
         self._frames.append(resize_video(t[None, None], self.predictor.interp_shape)[0, 0])
         self._count += 1
 

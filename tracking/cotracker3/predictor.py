@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from tracking.cotracker3.model import CoTracker3Base
 from tracking.cotracker3.offline import CoTracker3Offline
 from tracking.cotracker3.online import CoTracker3Online
 
@@ -62,14 +63,10 @@ def _autocast(device: torch.device, dtype: torch.dtype | None) -> contextlib.Abs
     return torch.autocast(device_type=device.type, dtype=dtype)
 
 
-class OfflinePredictor:
-    """Tracks queries through a whole clip with :class:`CoTracker3Offline`.
+class _Predictor:
+    """What both predictors share: the model, its resolution, device, dtype and autocast."""
 
-    With explicit queries a 6x6 support grid at frame 0 is added to the model's tracks
-    (and dropped from the output), as the reference predictor does.
-    """
-
-    def __init__(self, model: CoTracker3Offline, amp_dtype: torch.dtype | None = None) -> None:
+    def __init__(self, model: CoTracker3Base, amp_dtype: torch.dtype | None) -> None:
         self.model = model.eval()
         self.interp_shape = model.model_resolution
         self.amp_dtype = amp_dtype
@@ -78,6 +75,23 @@ class OfflinePredictor:
     def dtype(self) -> torch.dtype:
         """Parameter dtype of the model (float32 normally; float64 in precision checks)."""
         return next(self.model.parameters()).dtype
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+
+class OfflinePredictor(_Predictor):
+    """Tracks queries through a whole clip with :class:`CoTracker3Offline`.
+
+    With explicit queries a 6x6 support grid at frame 0 is added to the model's tracks
+    (and dropped from the output), as the reference predictor does.
+    """
+
+    model: CoTracker3Offline
+
+    def __init__(self, model: CoTracker3Offline, amp_dtype: torch.dtype | None = None) -> None:
+        super().__init__(model, amp_dtype)
 
     @torch.no_grad()
     def __call__(
@@ -91,7 +105,7 @@ class OfflinePredictor:
     ) -> Prediction:
         """video (B, T, 3, H, W) RGB 0..255; queries (B, N, 3) rows (t, x, y) in video pixels."""
         B, T, _, H, W = video.shape
-        device = next(self.model.parameters()).device
+        device = self.device
         video = resize_video(video.to(device, self.dtype), self.interp_shape)
         if queries is not None:
             queries = queries.to(device, self.dtype).clone()
@@ -138,12 +152,14 @@ class OfflinePredictor:
         return tracks, torch.where(before, inv_vis, vis), torch.where(before, inv_conf, conf)
 
 
-class OnlinePredictor:
+class OnlinePredictor(_Predictor):
     """Streams a video through :class:`CoTracker3Online`, 8 new frames per call.
 
     Call :meth:`start`, then :meth:`step` with frames ``[k*8, k*8 + 16)`` for k = 0, 1, ...
     (the last chunk may be shorter, more than 8 frames). Each step returns the whole history.
     """
+
+    model: CoTracker3Online
 
     def __init__(
         self,
@@ -151,16 +167,8 @@ class OnlinePredictor:
         add_support_grid: bool = False,
         amp_dtype: torch.dtype | None = None,
     ) -> None:
-        self.model = model.eval()
-        self.interp_shape = model.model_resolution
-        self.step_frames = model.step
+        super().__init__(model, amp_dtype)
         self.add_support_grid = add_support_grid
-        self.amp_dtype = amp_dtype
-
-    @property
-    def dtype(self) -> torch.dtype:
-        """Parameter dtype of the model (float32 normally; float64 in precision checks)."""
-        return next(self.model.parameters()).dtype
         self.queries: Tensor | None = None
         self.n_user = 0
 
@@ -173,7 +181,7 @@ class OnlinePredictor:
     ) -> None:
         """Reset the model and store the queries (B, N, 3) in pixels of a video_hw video."""
         self.model.init_video_online_processing()
-        device = next(self.model.parameters()).device
+        device = self.device
         if queries is not None:
             queries = queries.to(device, self.dtype).clone()
             queries[:, :, 1:] *= scale_xy(video_hw, self.interp_shape, queries)
@@ -198,7 +206,7 @@ class OnlinePredictor:
     def step(self, chunk: Tensor) -> Prediction:
         """chunk (B, T, 3, H, W) RGB 0..255 starting at :attr:`next_frame`."""
         H, W = chunk.shape[-2:]
-        device = next(self.model.parameters()).device
+        device = self.device
         video = resize_video(chunk.to(device, self.dtype), self.interp_shape)
         return self.step_resized(video, (H, W))
 

@@ -1,0 +1,125 @@
+"""CoTracker3 speed on CPU: seconds per online window, new frames/s, stereo-pair latency.
+
+Runs three configurations of the online model on a stream of 384x512 windows (16 frames, step
+8, 9 queries): "reference" (the reference's schedule: all 16 frames re-encoded in one batch,
+exact transformer), "exact" (per-frame encoding with the bit-exact feature cache) and "fast"
+(exact + fused attention and the virtual-track shortcut). Then the offline model on a stereo
+pair (T=2). Timing does not depend on the weights, so random ones are used unless --weights-dir.
+
+    python benchmarks/cotracker3.py [--threads 2] [--windows 4] [--weights-dir D]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from tracking.cotracker3.offline import CoTracker3Offline
+from tracking.cotracker3.online import CoTracker3Online
+from tracking.cotracker3.predictor import OfflinePredictor, grid_points
+from tracking.cotracker3.weights import load_weights
+
+H, W = 384, 512
+STEP, WINDOW = 8, 16
+ITERS = 6
+
+
+def synthetic_video(frames: int, seed: int = 0) -> torch.Tensor:
+    """A smooth random texture translating by (+2, +1) px per frame, RGB 0..255."""
+    g = torch.Generator().manual_seed(seed)
+    canvas = torch.nn.functional.interpolate(
+        torch.rand(1, 3, (H + frames) // 8, (W + 2 * frames) // 8, generator=g),
+        size=(H + frames, W + 2 * frames),
+        mode="bicubic",
+        align_corners=True,
+    )[0]
+    crops = [canvas[:, t : t + H, 2 * t : 2 * t + W] for t in range(frames)]
+    return (torch.stack(crops)[None].clamp(0, 1) * 255).round()
+
+
+def queries_3x3() -> torch.Tensor:
+    xy = grid_points(3, (100, 100)) + torch.tensor([W / 2 - 50, H / 2 - 50])
+    return torch.cat([torch.zeros(1, 9, 1), xy], dim=-1)
+
+
+def run_online(model: CoTracker3Online, video: torch.Tensor, queries: torch.Tensor, windows: int):
+    """Seconds for each window of a stream, and the final outputs."""
+    model.init_video_online_processing()
+    times, out = [], None
+    with torch.no_grad():
+        for k in range(windows):
+            t0 = time.perf_counter()
+            out = model(video[:, k * STEP : k * STEP + WINDOW], queries, iters=ITERS)
+            times.append(time.perf_counter() - t0)
+    return times, out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--windows", type=int, default=4, help="windows per stream (>= 2)")
+    parser.add_argument("--repeats", type=int, default=3, help="stereo-pair repetitions")
+    parser.add_argument("--weights-dir", type=Path, default=None)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    print(
+        f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
+        f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs"
+    )
+
+    online = CoTracker3Online().eval()
+    offline = CoTracker3Offline().eval()
+    if args.weights_dir is not None:
+        load_weights(online, args.weights_dir / "scaled_online.pth")
+        load_weights(offline, args.weights_dir / "scaled_offline.pth")
+    video = synthetic_video(STEP * (args.windows - 1) + WINDOW)
+    queries = queries_3x3()
+
+    configs = {
+        "reference": dict(cache=False, batch=None, fast=False),
+        "exact": dict(cache=True, batch=1, fast=False),
+        "fast": dict(cache=True, batch=1, fast=True),
+    }
+    results = {}
+    for name, cfg in configs.items():
+        online.cache_features, online.encoder_batch = cfg["cache"], cfg["batch"]
+        online.set_fast(cfg["fast"])
+        times, out = run_online(online, video, queries, args.windows)
+        steady = statistics.median(times[1:])
+        results[name] = out
+        print(
+            f"online {name:9s}: first window {times[0]:.2f} s, steady {steady:.2f} s/window "
+            f"({STEP / steady:.2f} new frames/s); windows {[round(t, 2) for t in times]}"
+        )
+    same = all(
+        torch.equal(a, b) for a, b in zip(results["reference"], results["exact"], strict=True)
+    )
+    diff = (results["fast"][0] - results["exact"][0]).abs().max().item()
+    print(f"exact == reference outputs bit for bit: {same}; fast vs exact coords {diff:.2e} px")
+
+    pair = video[:, [0, 2]]
+    for fast in (False, True):
+        offline.set_fast(fast)
+        with torch.no_grad():
+            model_t, pred_t = [], []
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                offline(pair, queries, iters=ITERS)
+                model_t.append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                OfflinePredictor(offline)(pair, queries)  # + 6x6 support grid, as the backend
+                pred_t.append(time.perf_counter() - t0)
+        print(
+            f"stereo pair {'fast' if fast else 'exact'}: model 9 queries "
+            f"{statistics.median(model_t):.2f} s, predictor 9+36 tracks "
+            f"{statistics.median(pred_t):.2f} s"
+        )
+
+
+if __name__ == "__main__":
+    main()
