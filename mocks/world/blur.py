@@ -44,21 +44,32 @@ def fit_affine_flow(points_px: np.ndarray, flow_px: np.ndarray) -> np.ndarray:
 
 
 def line_kernel(span_px: np.ndarray) -> np.ndarray:
-    """filter2D kernel averaging a centred segment `span_px` (dx, dy) long, bilinearly rasterised."""
+    """filter2D kernel averaging a centred segment `span_px` (dx, dy) long.
+
+    Each pixel along the segment's major axis gets the length of segment it covers, split linearly
+    between the two nearest pixels across: about two taps per pixel of length, and filter2D's cost
+    grows with the number of non-zero taps.
+    """
     span = np.asarray(span_px, dtype=float)
-    n = max(16, math.ceil(8 * float(np.linalg.norm(span))))
-    pts = ((np.arange(n) + 0.5) / n - 0.5)[:, None] * span
-    half = math.ceil(float(np.max(np.abs(pts)))) + 1
-    kernel = np.zeros((2 * half + 1, 2 * half + 1))
-    xy = pts + half
-    x0y0 = np.floor(xy).astype(int)
-    f = xy - x0y0
-    for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
-        w = (f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
-        np.add.at(kernel, (x0y0[:, 1] + dy, x0y0[:, 0] + dx), w)
+    major = 0 if abs(span[0]) >= abs(span[1]) else 1
+    length = abs(span[major])
+    slope = span[1 - major] / span[major] if length > 0 else 0.0
+    r = math.ceil(length / 2 + 0.5)
+    j = np.arange(-r, r + 1, dtype=float)
+    lo, hi = np.maximum(j - 0.5, -length / 2), np.minimum(j + 0.5, length / 2)
+    cover = np.clip(hi - lo, 0, None) if length > 0 else (j == 0).astype(float)
+    across = slope * np.clip((lo + hi) / 2, -length / 2, length / 2)
+    i0 = np.floor(across).astype(int)
+    f = across - i0
+    kernel = np.zeros((2 * r + 1, 2 * r + 1))
+    jj = np.arange(2 * r + 1)
+    np.add.at(kernel, (i0 + r, jj), cover * (1 - f))
+    np.add.at(kernel, (i0 + 1 + r, jj), cover * f)
+    if major == 1:  # built with rows across and columns along the segment
+        kernel = kernel.T
     rows, cols = np.nonzero(kernel > 1e-9)
-    r = int(max(np.max(np.abs(rows - half)), np.max(np.abs(cols - half))))
-    kernel = kernel[half - r : half + r + 1, half - r : half + r + 1]
+    e = int(max(np.max(np.abs(rows - r)), np.max(np.abs(cols - r))))
+    kernel = kernel[r - e : r + e + 1, r - e : r + e + 1]
     return (kernel / kernel.sum()).astype(np.float32)
 
 

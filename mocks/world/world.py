@@ -65,7 +65,8 @@ class StereoWorld:
         ph = self.phantom
         self._tex_offset = ph.texel(np.zeros(2)).astype(np.float32)
         self._relief_offset = ph.relief_texel(np.zeros(2)).astype(np.float32)
-        self._relief = np.ascontiguousarray(np.dstack([ph.height_mm, ph.slope]))
+        # height and slopes packed in 4 channels: cv2.remap samples 4-channel float maps fastest
+        self._relief = np.dstack([ph.height_mm, ph.slope, np.zeros_like(ph.height_mm)])
         self._flat = not np.any(ph.height_mm)
         self._vignette = tuple(1.0 - np.float32(cfg.vignetting) * e.radius**2 for e in self.eyes)
 
@@ -221,10 +222,10 @@ class StereoWorld:
         if light.falloff:
             energy = energy * (REFERENCE_DISTANCE_MM**2 / dist2)
         energy *= np.float32(light.intensity)
-        shade = np.empty((*uv.shape[:2], 2), np.uint8)
         gain = energy * (light.ambient + (1 - light.ambient) * diffuse)
-        shade[..., 0] = np.clip(gain * GAIN_SCALE + 0.5, 0, 255)
         gloss = np.float32(light.specular * ph.specular * 255.0)
+        shade = np.empty((*uv.shape[:2], 2), np.uint8)
+        shade[..., 0] = np.clip(gain * GAIN_SCALE + 0.5, 0, 255)
         shade[..., 1] = np.clip(energy * spec * gloss + 0.5, 0, 255)
         tex_map = uv * np.float32(1.0 / TEXEL_MM) + self._tex_offset
         image = cv2.remap(
