@@ -57,8 +57,10 @@ def test_error_well_under_the_papers(stage: str, speed_mm_s: float) -> None:
 def test_3d_print_phantom_is_tracked_without_loss() -> None:
     seq = sequence("xyz", 10.0, 1.2, phantom="print3d")
     samples = _track(seq, _classical(seq))
+    err = _error(seq, samples)
+    print(f"\n3D-print phantom, xyz at 10 mm/s: mean 3D error {err:.3f} mm")
     assert all(s.valid and s.n_inliers >= 3 for s in samples)
-    assert _error(seq, samples) < 0.35 * PAPER_MM[10.0]
+    assert err < 0.35 * PAPER_MM[10.0]
 
 
 @dataclass

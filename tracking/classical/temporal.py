@@ -53,7 +53,7 @@ class LKTracker:
     anchor_refine_px: int = 3
     anchor_near_px: int = 6
     anchor_search_px: int = 32
-    anchor_patch_px: int = 32
+    anchor_patch_px: int = 48
     min_anchor_score: float = 0.5
     latency_frames: int = 0
     _patches: np.ndarray | None = field(default=None, repr=False)
