@@ -173,3 +173,27 @@ def test_track_bad_input(tmp_path: Path) -> None:
     assert "calibration is for 1920x1080" in _one_line_error(
         _invoke("track", str(seq_dir), "--calib", str(tmp_path / "stereo.yaml"), "--out", out)
     )
+
+
+def test_track_reads_a_recording_run_folder(tmp_path: Path) -> None:
+    recorder_mod = pytest.importorskip("lab.recording.recorder")
+    seq = sequence("xyz", 50.0, 0.6)
+    run = tmp_path / "run"
+    with recorder_mod.Recorder(run, fps=30.0) as rec:
+        for frame in seq.frames[:6]:
+            rec.write_frame(frame)
+    seq.world.calibration.save(tmp_path / "stereo.yaml")
+    res = _invoke(
+        "track",
+        str(run),
+        "--calib",
+        str(tmp_path / "stereo.yaml"),
+        "--out",
+        str(tmp_path / "t.csv"),
+    )
+    assert res.exit_code == 0, res.output
+    rows = _rows(tmp_path / "t.csv")
+    assert [float(r["t_s"]) for r in rows] == pytest.approx(
+        [f.meta.t_s for f in seq.frames[:6]], abs=1e-4
+    )
+    assert all(int(r["n_inliers"]) > 0 for r in rows)
