@@ -136,6 +136,7 @@ def execute_run(
     status, reason = "complete", ""
     streamer = _Streamer(rig, traj, recorder)
     try:
+        recorder.write_robot(rig.robot.current_pose())  # the truth at rest, before streaming
         first = rig.camera.read(timeout_s=2.0)
         recorder.write_frame(first)
         frames += 1

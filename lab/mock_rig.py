@@ -116,5 +116,6 @@ def build_mock_rig(config: RigConfig) -> Rig:
         mount=mount,
         home=world.home_pose,
         kind=config.rig,
+        devices={"controller": controller, "worlds": mount},
         _stack=stack,
     )

@@ -48,7 +48,11 @@ class OperatorMount:
 
 @dataclass
 class Rig:
-    """Everything a session drives; `close()` stops the robot and releases the devices."""
+    """Everything a session drives; `close()` stops the robot and releases the devices.
+
+    `devices` names what stands behind the drivers (on a mock rig: the mock controller and the
+    simulated world) for diagnostics and fault injection in tests; the lab never branches on it.
+    """
 
     config: RigConfig
     robot: Robot
@@ -57,7 +61,7 @@ class Rig:
     mount: PhantomMount
     home: Pose
     kind: str
-    latency_hint_s: float | None = None
+    devices: dict[str, object] = field(default_factory=dict)
     _stack: ExitStack = field(default_factory=ExitStack, repr=False)
 
     @property

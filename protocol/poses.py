@@ -14,7 +14,7 @@ class PoseSetSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     centre_mm: tuple[float, float, float] = (400.0, 0.0, 300.0)
-    size_mm: tuple[float, float, float] = (30.0, 30.0, 30.0)
+    size_mm: tuple[float, float, float] = (25.0, 25.0, 25.0)
     counts: tuple[int, int, int] = (5, 5, 5)
     held_out_fraction: float = Field(default=0.2, ge=0.0, lt=1.0)
     seed: int = 0

@@ -148,9 +148,9 @@ class SafetyLimits(StrictModel):
 class BoardConfig(StrictModel):
     """The calibration checkerboard mounted on the flange: inner corners and square size."""
 
-    cols: int = Field(default=6, ge=2)
+    cols: int = Field(default=5, ge=2)
     rows: int = Field(default=4, ge=2)
-    square_mm: float = Field(default=2.5, gt=0)
+    square_mm: float = Field(default=2.0, gt=0)
 
 
 class RigConfig(StrictModel):

@@ -1,0 +1,122 @@
+"""The orchestrator on the mock rig: refusals before motion, a full small session end to end."""
+
+from __future__ import annotations
+
+import csv
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lab.experiment import PlanRejectedError, execute_run, planned_trajectories, run_plan
+from lab.mock_rig import MOCK_CAPTURE_LATENCY_S
+from lab.recording import RunReader
+from lab.rig import open_rig
+from lab.session import calibrate_rig, evaluate_session
+from protocol.errors import ConfigError
+from protocol.plan import DensitySweep, ExperimentPlan
+from protocol.poses import PoseSetSpec
+from protocol.rig import RigConfig, SafetyLimits
+
+pytestmark = pytest.mark.network
+
+
+def _plan(**kw) -> ExperimentPlan:
+    base = {
+        "phantoms": ["tissue"],
+        "stages": ["xyz"],
+        "velocities_mm_s": [30.0],
+        "repetitions": 1,
+        "duration_s": 1.5,
+        "settle_s": 0.1,
+        "density_sweep": DensitySweep(enabled=False),
+    }
+    return ExperimentPlan(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def rig():
+    with open_rig(RigConfig(rig="mock")) as r:
+        yield r
+
+
+def test_plan_over_the_speed_limit_is_refused_before_any_motion(rig, tmp_path: Path) -> None:
+    before = rig.robot.current_pose().pose.position
+    slow_rig = replace(
+        rig, config=rig.config.model_copy(update={"safety": SafetyLimits(max_speed_mm_s=60.0)})
+    )
+    with pytest.raises(PlanRejectedError, match=r"speed 80.0 mm/s is outside 0..60.0"):
+        run_plan(slow_rig, _plan(velocities_mm_s=[10.0, 80.0]), tmp_path)
+    assert not (tmp_path / "runs").exists()
+    assert np.allclose(rig.robot.current_pose().pose.position, before, atol=0.01)
+
+
+def test_plan_leaving_the_workspace_is_refused_before_any_motion(rig, tmp_path: Path) -> None:
+    home = rig.home.position
+    tight = SafetyLimits(workspace_min_mm=tuple(home - 10.0), workspace_max_mm=tuple(home + 10.0))
+    tight_rig = replace(rig, config=rig.config.model_copy(update={"safety": tight}))
+    with pytest.raises(PlanRejectedError, match="leaves the workspace"):
+        planned_trajectories(_plan(), tight_rig)
+    with pytest.raises(PlanRejectedError, match="leaves the workspace"):
+        run_plan(tight_rig, _plan(), tmp_path)
+    assert not (tmp_path / "runs").exists()
+
+
+def test_missing_camera_to_robot_calibration_is_a_clear_error(rig, tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="run `stereotap calibrate` first"):
+        rig.camera_to_robot()
+    with pytest.raises(ConfigError, match="not found"):
+        rig.camera_to_robot(tmp_path)
+
+
+def test_lost_feedback_mid_run_aborts_the_run_and_stops_the_robot(rig, tmp_path: Path) -> None:
+    plan = _plan(duration_s=3.0)
+    ((spec, traj),) = planned_trajectories(plan, rig)
+    faults = rig.devices["controller"].faults
+    timer = threading.Timer(1.5, lambda: setattr(faults, "egm_silent", True))
+    timer.start()
+    try:
+        outcome = execute_run(rig, spec, traj, plan, tmp_path, "classical")
+    finally:
+        timer.cancel()
+        faults.egm_silent = False
+    assert outcome.status == "aborted" and "EGM feedback lost" in outcome.reason
+    reader = RunReader(outcome.run_dir)
+    assert reader.status == "aborted" and reader.manifest.reason == outcome.reason
+    assert len(reader.robot()) > 10 and reader.frame_index()
+    p0 = rig.robot.current_pose().pose.position
+    time.sleep(0.3)
+    assert np.linalg.norm(rig.robot.current_pose().pose.position - p0) < 0.05  # standing still
+
+
+@pytest.mark.slow
+def test_calibrate_run_and_evaluate_end_to_end(rig, tmp_path: Path) -> None:
+    centre = tuple(float(v) for v in rig.home.position_mm)
+    fit = calibrate_rig(
+        rig, tmp_path / "calibration", PoseSetSpec(centre_mm=centre, counts=(3, 2, 2))
+    )
+    assert fit.held_out is not None and fit.held_out.mean_mm < 0.062  # half the paper's 0.124 mm
+    outcomes = run_plan(rig, _plan(), tmp_path, "classical")
+    assert [o.status for o in outcomes] == ["complete"]
+    assert outcomes[0].frames >= 1.5 * 30
+    assert outcomes[0].stream["feedback_rate_hz"] > 60  # EGM shares the cores with rendering
+
+    evaluation = evaluate_session(tmp_path / "runs", fit, tmp_path)
+    assert abs(evaluation.latency_s - MOCK_CAPTURE_LATENCY_S) < 0.015
+    (result,) = evaluation.results
+    assert result.metrics.mean_error_mm < 1.0  # paper: about 1.5 mm at 30 mm/s
+    rows = list(csv.DictReader((tmp_path / "results.csv").open()))
+    assert {
+        "phantom",
+        "stage",
+        "velocity_mm_s",
+        "trajectory",
+        "n_points",
+        "backend",
+        "mean_error_mm",
+    } <= set(rows[0])
+    assert rows[0]["phantom"] == "tissue" and rows[0]["n_points"] == "9"
+    assert evaluation.report.exists() and "error vs velocity" in evaluation.report.read_text()
