@@ -8,8 +8,9 @@ projected at the exposure's start and end) fitted by an affine field, which hold
 makes the true field deviate from affine by only relief/distance (~2 %) of the blur length.
 The passes stop once neighbouring instants are at most FILL_MAX_PX apart; one cv2.filter2D with a
 segment of that spacing along the motion at the image centre then joins them into the continuous
-average (a pass costs as much as the fill, so the fill replaces the last two or three passes). Only
-the fill ignores how the field varies over the image: a fraction of a pixel at that length.
+average (a pass costs about as much as a short fill, so the fill replaces the last two or three
+passes). Only the fill ignores how the field varies over the image, so there are enough passes to
+keep that variation (zoom, roll) between neighbouring instants under FILL_VARIATION_PX.
 """
 
 from __future__ import annotations
@@ -20,15 +21,22 @@ import cv2
 import numpy as np
 
 MIN_BLUR_PX = 0.75  # motion shorter than this adds nothing visible
-FILL_MAX_PX = 4.0  # longest spacing of the instants that the line fill joins
+FILL_MAX_PX = 5.0  # longest spacing of the instants that the line fill joins
+FILL_VARIATION_PX = 1.5  # most the fill may differ from the local spacing of the instants
 MAX_PASSES = 7
 
 
-def passes_for(max_motion_px: float) -> int:
-    """Halving passes needed so neighbouring instants are at most FILL_MAX_PX apart."""
-    if max_motion_px <= FILL_MAX_PX:
-        return 0
-    return min(MAX_PASSES, math.ceil(math.log2(max_motion_px / FILL_MAX_PX)))
+def passes_for(flow_affine: np.ndarray, max_motion_px: float, size: tuple[int, int]) -> int:
+    """Halving passes needed so that the line fill stays short and nearly uniform.
+
+    Neighbouring instants end at most FILL_MAX_PX apart, and the field's variation between the image
+    centre and its corners, divided by 2^passes, at most FILL_VARIATION_PX.
+    """
+    w, h = size
+    corners = np.array([[-w, -h], [w, -h], [-w, h], [w, h]], dtype=float) / 2
+    variation = float(np.max(np.linalg.norm(corners @ flow_affine[:, :2].T, axis=1)))
+    need = max(max_motion_px / FILL_MAX_PX, variation / FILL_VARIATION_PX)
+    return 0 if need <= 1 else min(MAX_PASSES, math.ceil(math.log2(need)))
 
 
 def first_instant(passes: int) -> float:
@@ -87,7 +95,7 @@ def motion_blur(
             borderMode=cv2.BORDER_REPLICATE,
         )  # fmt: skip
         out = cv2.addWeighted(out, 0.5, shifted, 0.5, 0.0)
-    fill = flow_affine @ np.array([centre_px[0], centre_px[1], 1.0]) / (1 << passes)
-    if np.linalg.norm(fill) > MIN_BLUR_PX / 2:
-        out = cv2.filter2D(out, -1, line_kernel(fill), borderType=cv2.BORDER_REPLICATE)
+    kernel = line_kernel(flow_affine @ np.array([centre_px[0], centre_px[1], 1.0]) / (1 << passes))
+    if kernel.size > 1:  # a fill shorter than a pixel rasterises to the identity
+        out = cv2.filter2D(out, -1, kernel, borderType=cv2.BORDER_REPLICATE)
     return out

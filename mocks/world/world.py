@@ -130,7 +130,7 @@ class StereoWorld:
                 if motion_px <= MIN_BLUR_PX:
                     flow_affine = None
                 else:
-                    passes = passes_for(motion_px)
+                    passes = passes_for(flow_affine, motion_px, eye.size)
             t_first = t0 + exp * first_instant(passes) if flow_affine is not None else t_s
             jobs.append((side, self.T_cam_phantom(pose_at(t_first)), flow_affine, passes))
         right = _eye_pool().submit(self._render_eye, t_s, *jobs[1])

@@ -167,6 +167,42 @@ def test_blur_smears_along_the_projected_motion() -> None:
     assert abs(across - sharp_spread[1]) < 0.15 * sharp_spread[1] + 0.5
 
 
+def test_blur_follows_each_points_own_motion_when_moving_in_depth() -> None:
+    """Moving along the optical axis smears the image radially: opposite sides smear in opposite
+    directions, by their own lengths, centred on where each point is at mid-exposure."""
+    uv = [(-40.0, 0.0), (40.0, 0.0), (0.0, 22.0)]
+    world = StereoWorld(
+        WorldConfig(
+            phantom="print3d", seed=3, dots_uv_mm=uv, noise_sigma=0.0, vignetting=0.0,
+            relief_scale=0.0, light=FLAT_LIGHT,
+        )
+    )  # fmt: skip
+    geo = StereoGeometry(world.calibration)
+    p0 = world.home_pose.position
+    velocity = world.truth.T_robot_cam[:3, 2] * 150.0  # mm/s away from the lens
+
+    def pose_at(t: float) -> Pose:
+        return world.home_pose.with_position(p0 + velocity * t)
+
+    exp = world.config.exposure_s
+    start, mid, end = (
+        geo.project(world.surface_points_cam(pose_at(t), np.array(uv)))[0]
+        for t in (-exp / 2, 0.0, exp / 2)
+    )
+    motion = end - start
+    assert np.dot(motion[0], motion[1]) < 0 and np.linalg.norm(motion[:2], axis=1).min() > 15
+    left, _ = world.render(pose_at, 0.0)
+    sharp, _ = world.render_static(pose_at(0.0))
+    for k in range(len(uv)):
+        length = float(np.linalg.norm(motion[k]))
+        (along, across), (sharp_along, sharp_across) = (
+            _spread(img, mid[k], motion[k]) for img in (left, sharp)
+        )
+        assert along - sharp_along == pytest.approx(length**2 / 12, rel=0.2, abs=0.5)
+        assert abs(across - sharp_across) < 0.1 * sharp_across + 0.5
+        assert np.linalg.norm(_dot_centroid(left, mid[k], half=24) - mid[k]) < 0.5
+
+
 def _spread(image: np.ndarray, centre: np.ndarray, direction: np.ndarray) -> tuple[float, float]:
     """Darkness variance (px^2) of the dot along and across `direction`."""
     half = 30
