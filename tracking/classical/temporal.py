@@ -52,6 +52,7 @@ class LKTracker:
     anchor: bool = True
     anchor_refine_px: int = 3
     anchor_near_px: int = 6
+    anchor_points_per_frame: int = 36
     anchor_search_px: int = 32
     anchor_patch_px: int = 48
     min_anchor_score: float = 0.5
@@ -167,12 +168,15 @@ class LKTracker:
         """Re-find each point's first-frame patch near its estimate: sub-pixel ZNCC within
         `anchor_near_px` where LK held, else (or when that fails) a coarse ZNCC search at half
         resolution over `anchor_search_px` first. ZNCC ignores gain and offset, so shading
-        changes with distance do not bias it."""
+        changes with distance do not bias it. With many points, those LK holds are re-found in
+        turns of at most `anchor_points_per_frame`."""
         out = pts.copy()
         held = np.zeros(len(pts), dtype=bool)
-        near = np.flatnonzero(ok)
+        stride = -(-len(pts) // self.anchor_points_per_frame)
+        due = ~ok | (np.arange(len(pts)) % stride == self._index % stride)
+        near = np.flatnonzero(ok & due)
         out[near], held[near] = self._fine(grey, pts[near], near, self.anchor_near_px)
-        far = np.flatnonzero(~held)
+        far = np.flatnonzero(due & ~held)
         if len(far):
             coarse, zncc = self._relocate(grey, pts[far], far)
             fine, fine_ok = self._fine(grey, coarse, far, self.anchor_refine_px)
