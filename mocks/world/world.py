@@ -7,6 +7,7 @@ import logging
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -33,6 +34,18 @@ NEWTON_STEPS = 4
 REFERENCE_DISTANCE_MM = 100.0
 GAIN_SCALE = 128.0  # shading gain is carried as uint8 / GAIN_SCALE (up to 2x, steps of 0.8 %)
 MOTION_SUBSAMPLE = 3  # every 3rd coarse ray along each axis estimates the motion over the exposure
+
+
+class Hits(NamedTuple):
+    """Ray/surface intersections on a ray grid (phantom frame, mm), each a (gh, gw) float32 array."""
+
+    u: np.ndarray
+    v: np.ndarray
+    h: np.ndarray  # relief height at (u, v)
+    hu: np.ndarray  # dh/du
+    hv: np.ndarray  # dh/dv
+    origin: np.ndarray  # the rays' common origin (3,)
+    ok: np.ndarray  # bool: the ray meets the surface from the front
 
 
 class StereoWorld:
@@ -153,44 +166,49 @@ class StereoWorld:
         key = f"{self.config.seed}:{round(t_s * 1e6)}:{side}".encode()
         return int.from_bytes(hashlib.blake2b(key, digest_size=4).digest(), "little")
 
-    def _intersect(
-        self, rays: np.ndarray, centre: np.ndarray, T_cam_phantom: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _intersect(self, rays: np.ndarray, centre: np.ndarray, T_cam_phantom: np.ndarray) -> Hits:
         """Where a 2D grid of rays (gh, gw, 3) meets the surface, in the phantom frame.
 
-        Returns the hit points' plane coordinates uv (gh, gw, 2) mm, the relief there (gh, gw, 3:
-        height, dh/du, dh/dv), the ray origin and which rays hit. Newton's method on the ray
-        parameter from the base plane: one cv2.remap of the packed relief per step gives the height
-        and its slope; the relief is smooth, so NEWTON_STEPS converge to well below 1e-4 mm.
+        Newton's method on the ray parameter from the base plane: one cv2.remap of the packed relief
+        per step gives the height and its slopes; the relief is smooth, so NEWTON_STEPS converge to
+        ~1e-5 mm. Each quantity is its own contiguous (gh, gw) float32 array.
         """
         R, t = T_cam_phantom[:3, :3], T_cam_phantom[:3, 3]
         origin = R.T @ (centre - t)
-        dirs = rays @ R.astype(np.float32)  # R^T d per ray
-        dz = dirs[..., 2]
+        du, dv, dz = cv2.split(rays @ R.astype(np.float32))  # R^T d per ray
         facing = dz < -1e-6
-        dz = np.where(facing, dz, np.float32(-1e-6))
+        dz[~facing] = -1e-6
         oz = np.float32(origin[2])
         s = -oz / dz
-        # relief texel of the point at ray parameter s: s * step + base
-        step = dirs[..., :2] / np.float32(RELIEF_TEXEL_MM)
-        base = (origin[:2] / RELIEF_TEXEL_MM + self._relief_offset).astype(np.float32)
         if self._flat:
-            relief = np.zeros((*dz.shape, 3), np.float32)
+            h = hu = hv = np.zeros_like(s)
         else:
+            # relief texel of the point at ray parameter s: s * step + base
+            cu, cv_ = (origin[:2] / RELIEF_TEXEL_MM + self._relief_offset).astype(np.float32)
+            su, sv = du / np.float32(RELIEF_TEXEL_MM), dv / np.float32(RELIEF_TEXEL_MM)
+            half_dz = dz * np.float32(0.5)
             for _ in range(NEWTON_STEPS):
-                relief = self._relief_at(s[..., None] * step + base)
-                g = oz + s * dz - relief[..., 0]
-                dg = dz - relief[..., 1] * dirs[..., 0] - relief[..., 2] * dirs[..., 1]
-                s = s - g / np.minimum(dg, np.float32(0.5) * dz)
-            relief = self._relief_at(s[..., None] * step + base)
-        uv = origin[:2].astype(np.float32) + s[..., None] * dirs[..., :2]
-        return uv, relief, origin, facing & (s > 0)
+                h, hu, hv = self._relief_at(s * su + cu, s * sv + cv_)
+                g = s * dz
+                g += oz - h
+                dg = hu * du
+                dg += hv * dv
+                np.subtract(dz, dg, out=dg)
+                np.minimum(dg, half_dz, out=dg)
+                g /= dg
+                s -= g
+            h, hu, hv = self._relief_at(s * su + cu, s * sv + cv_)
+        u = s * du + np.float32(origin[0])
+        v = s * dv + np.float32(origin[1])
+        return Hits(u, v, h, hu, hv, origin, facing & (s > 0))
 
-    def _relief_at(self, texel_map: np.ndarray) -> np.ndarray:
-        """Bilinear (height, dh/du, dh/dv) at a 2D map of relief texel coordinates (0 off the plate)."""
-        return cv2.remap(
-            self._relief, texel_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
-        )
+    def _relief_at(
+        self, col: np.ndarray, row: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Bilinear height, dh/du and dh/dv at relief texel coordinates (0 off the plate)."""
+        rel = cv2.remap(self._relief, col, row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        h, hu, hv, _ = cv2.split(rel)
+        return h, hu, hv
 
     def _shade(self, side: int, T_cam_phantom: np.ndarray) -> np.ndarray:
         """Sharp shaded BGRA frame of one eye at one pose (before blur and sensor effects).
@@ -199,37 +217,38 @@ class StereoWorld:
         highlight; the albedo is looked up once per full-resolution pixel with cv2.remap.
         """
         eye = self.eyes[side]
-        uv, relief, origin, ok = self._intersect(eye.rays, eye.centre, T_cam_phantom)
+        hit = self._intersect(eye.rays, eye.centre, T_cam_phantom)
         ph, light = self.phantom, self.config.light
-        hu, hv, hz = uv[..., 0], uv[..., 1], relief[..., 0]
+        pu, pv, pz = hit.u, hit.v, hit.h
         # unit normal (-dh/du, -dh/dv, 1) / n
-        inv_n = 1.0 / np.sqrt(relief[..., 1] ** 2 + relief[..., 2] ** 2 + 1.0)
-        nx, ny = -relief[..., 1] * inv_n, -relief[..., 2] * inv_n
+        inv_n = 1.0 / np.sqrt(hit.hu * hit.hu + hit.hv * hit.hv + 1.0)
+        nx, ny = -hit.hu * inv_n, -hit.hv * inv_n
         R, t = T_cam_phantom[:3, :3], T_cam_phantom[:3, 3]
         lp = (R.T @ (np.asarray(light.position_cam_mm) - t)).astype(np.float32)
-        lx, ly, lz = lp[0] - hu, lp[1] - hv, lp[2] - hz
+        lx, ly, lz = lp[0] - pu, lp[1] - pv, lp[2] - pz
         dist2 = lx * lx + ly * ly + lz * lz
         inv_d = 1.0 / np.sqrt(dist2)
         lx, ly, lz = lx * inv_d, ly * inv_d, lz * inv_d
-        o = origin.astype(np.float32)
-        vx, vy, vz = o[0] - hu, o[1] - hv, o[2] - hz
+        o = hit.origin.astype(np.float32)
+        vx, vy, vz = o[0] - pu, o[1] - pv, o[2] - pz
         inv_v = 1.0 / np.sqrt(vx * vx + vy * vy + vz * vz)
-        hx, hy, hz_ = lx + vx * inv_v, ly + vy * inv_v, lz + vz * inv_v
-        inv_h = 1.0 / np.sqrt(hx * hx + hy * hy + hz_ * hz_)
+        bx, by, bz = lx + vx * inv_v, ly + vy * inv_v, lz + vz * inv_v  # half vector
+        inv_b = 1.0 / np.sqrt(bx * bx + by * by + bz * bz)
         diffuse = np.maximum(nx * lx + ny * ly + inv_n * lz, 0.0)
-        spec = np.maximum((nx * hx + ny * hy + inv_n * hz_) * inv_h, 0.0) ** ph.shininess
-        energy = self._vignette[side] * ok
+        spec = np.maximum((nx * bx + ny * by + inv_n * bz) * inv_b, 0.0) ** ph.shininess
+        energy = self._vignette[side] * hit.ok
         if light.falloff:
             energy = energy * (REFERENCE_DISTANCE_MM**2 / dist2)
         energy *= np.float32(light.intensity)
         gain = energy * (light.ambient + (1 - light.ambient) * diffuse)
         gloss = np.float32(light.specular * ph.specular * 255.0)
-        shade = np.empty((*uv.shape[:2], 2), np.uint8)
+        shade = np.empty((*pu.shape, 2), np.uint8)
         shade[..., 0] = np.clip(gain * GAIN_SCALE + 0.5, 0, 255)
         shade[..., 1] = np.clip(energy * spec * gloss + 0.5, 0, 255)
-        tex_map = uv * np.float32(1.0 / TEXEL_MM) + self._tex_offset
+        tex_col = eye.upsample(pu * np.float32(1.0 / TEXEL_MM) + self._tex_offset[0])
+        tex_row = eye.upsample(pv * np.float32(1.0 / TEXEL_MM) + self._tex_offset[1])
         image = cv2.remap(
-            ph.albedo, eye.upsample(tex_map), None, cv2.INTER_LINEAR,
+            ph.albedo, tex_col, tex_row, cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_CONSTANT, borderValue=(*BACKGROUND_BGR, 0),
         )  # fmt: skip
         gain_full, spec_full = cv2.split(eye.upsample(shade))
@@ -247,12 +266,12 @@ class StereoWorld:
         exposure's start and end.
         """
         sub = (slice(None, None, MOTION_SUBSAMPLE), slice(None, None, MOTION_SUBSAMPLE))
-        uv, relief, _, ok = self._intersect(eye.rays[sub], eye.centre, T_mid)
-        hit = np.column_stack([uv.reshape(-1, 2), relief[..., 0].ravel()]).astype(float)
-        ends = [eye.project(hit @ T[:3, :3].T + T[:3, 3]) for T in (T_start, T_end)]
+        hit = self._intersect(eye.rays[sub], eye.centre, T_mid)
+        pts = np.column_stack([hit.u.ravel(), hit.v.ravel(), hit.h.ravel()]).astype(float)
+        ends = [eye.project(pts @ T[:3, :3].T + T[:3, 3]) for T in (T_start, T_end)]
         flow = ends[1] - ends[0]
         px = eye.grid_px[sub].reshape(-1, 2)
-        ok = ok.ravel()
+        ok = hit.ok.ravel()
         use = ok if ok.sum() >= 3 else np.ones(len(ok), bool)
         return fit_affine_flow(px[use], flow[use]), float(np.max(np.linalg.norm(flow[use], axis=1)))
 
