@@ -23,7 +23,7 @@ from tracking.backends import (
 )
 from tracking.geometry import StereoGeometry
 from tracking.interfaces import check_points
-from tracking.queries import centre_template, grid_points
+from tracking.queries import centre_template, grid_points, template_mask, trackable_points
 from tracking.tracker3d import Tracker3D
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -192,6 +192,12 @@ def track(
         int, typer.Option("--grid", help="n for an n x n grid in the centre template")
     ] = 3,
     template_px: Annotated[int, typer.Option("--template-px", help="centre template side")] = 100,
+    trackable: Annotated[
+        bool,
+        typer.Option(
+            "--trackable", help="the n*n strongest Shi-Tomasi corners instead of a uniform grid"
+        ),
+    ] = False,
     fps: Annotated[float, typer.Option("--fps", help="frame rate of an image folder")] = 30.0,
     backend: Annotated[str, typer.Option("--backend", help=_BACKEND_HELP)] = "classical",
 ) -> None:
@@ -204,11 +210,13 @@ def track(
         first = next(stream, None)
         if first is None:
             raise InputError(f"{sequence}: no frames")
-        query = (
-            read_points_csv(points)
-            if points is not None
-            else grid_points(centre_template(first.left.shape, template_px), grid)
-        )
+        box = centre_template(first.left.shape, template_px)
+        if points is not None:
+            query = read_points_csv(points)
+        elif trackable:
+            query = trackable_points(first.left, template_mask(first.left.shape, box), grid * grid)
+        else:
+            query = grid_points(box, grid)
         samples.append(tracker.initialize(first, query))
         for frame in stream:
             samples.extend(tracker.update(frame))

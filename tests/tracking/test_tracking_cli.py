@@ -99,6 +99,12 @@ def test_track_on_a_rendered_sequence(tmp_path: Path) -> None:
     tracked = np.array([[float(r[k]) for k in ("x_mm", "y_mm", "z_mm")] for r in rows])
     truth = seq.truth_cam_mm[:10]
     assert paper_error_mm(tracked, truth, seq.world.truth.T_robot_cam, seq.axes) < 0.5
+    res = _invoke(
+        "track", str(folder), "--calib", str(tmp_path / "stereo.yaml"),
+        "--out", str(tmp_path / "t2.csv"), "--trackable", "--grid", "2",
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert {r["n_points"] for r in _rows(tmp_path / "t2.csv")} == {"4"}
 
 
 def _one_line_error(res) -> str:
