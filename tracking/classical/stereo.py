@@ -55,7 +55,7 @@ class EpipolarMatcher:
 
     def match(self, left: np.ndarray, right: np.ndarray, points_xy: np.ndarray) -> StereoResult:
         """Match `points_xy` (left rectified pixels) into the right image."""
-        n = len(np.asarray(points_xy).reshape(-1, 2))
+        n = len(check_points(points_xy, left.shape, "left points"))
         hi = np.inf if self.max_disparity_px is None else self.max_disparity_px
         return self.match_in_range(
             left, right, points_xy, np.full(n, self.min_disparity_px), np.full(n, hi)
