@@ -12,7 +12,14 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from mocks.world.blur import MIN_BLUR_PX, first_instant, fit_affine_flow, motion_blur, passes_for
+from mocks.world.blur import (
+    MAX_PASSES,
+    MIN_BLUR_PX,
+    first_instant,
+    fit_affine_flow,
+    motion_blur,
+    passes_for,
+)
 from mocks.world.config import WorldConfig
 from mocks.world.eye import Eye
 from mocks.world.phantoms import (
@@ -34,6 +41,15 @@ NEWTON_STEPS = 4
 REFERENCE_DISTANCE_MM = 100.0
 GAIN_SCALE = 128.0  # shading gain is carried as uint8 / GAIN_SCALE (up to 2x, steps of 0.8 %)
 MOTION_SUBSAMPLE = 3  # every 3rd coarse ray along each axis estimates the motion over the exposure
+
+
+class _Exposure(NamedTuple):
+    """Phantom poses (4x4, camera frame) at an exposure's start and end, and at each instant
+    (indexed by the number of blur passes) that the blur's first sub-exposure may take."""
+
+    T_start: np.ndarray
+    T_end: np.ndarray
+    T_first: tuple[np.ndarray, ...]
 
 
 class Hits(NamedTuple):
@@ -130,32 +146,35 @@ class StereoWorld:
         thread; the right eye renders on a worker thread (OpenCV and numpy release the GIL).
         """
         exp = self.config.exposure_s
-        t0, t1 = t_s - exp / 2, t_s + exp / 2
-        blur = self.config.blur and exp > 0
-        if blur:
-            T_start, T_end = self.T_cam_phantom(pose_at(t0)), self.T_cam_phantom(pose_at(t1))
-            T_mid = self.T_cam_phantom(pose_at(t_s))
-        jobs = []
-        for side, eye in enumerate(self.eyes):
-            passes, flow_affine = 0, None
-            if blur:
-                flow_affine, motion_px = self._motion(eye, T_mid, T_start, T_end)
-                if motion_px <= MIN_BLUR_PX:
-                    flow_affine = None
-                else:
-                    passes = passes_for(flow_affine, motion_px, eye.size)
-            t_first = t0 + exp * first_instant(passes) if flow_affine is not None else t_s
-            jobs.append((side, self.T_cam_phantom(pose_at(t_first)), flow_affine, passes))
-        right = _eye_pool().submit(self._render_eye, t_s, *jobs[1])
-        left = self._render_eye(t_s, *jobs[0])
+        t0 = t_s - exp / 2
+        T_mid = self.T_cam_phantom(pose_at(t_s))
+        motion = None
+        if self.config.blur and exp > 0:
+            # every instant an eye may start its blur at, so the workers need not call pose_at
+            T_firsts = tuple(
+                self.T_cam_phantom(pose_at(t0 + exp * first_instant(p)))
+                for p in range(MAX_PASSES + 1)
+            )
+            motion = _Exposure(
+                self.T_cam_phantom(pose_at(t0)), self.T_cam_phantom(pose_at(t0 + exp)), T_firsts
+            )
+        right = _eye_pool().submit(self._render_eye, t_s, 1, T_mid, motion)
+        left = self._render_eye(t_s, 0, T_mid, motion)
         return left, right.result()
 
     def _render_eye(
-        self, t_s: float, side: int, T_cam_phantom: np.ndarray, flow: np.ndarray | None, passes: int
+        self, t_s: float, side: int, T_mid: np.ndarray, motion: _Exposure | None
     ) -> np.ndarray:
         """One eye's sensor image: shaded frame, motion blur, then noise and mask."""
         eye = self.eyes[side]
-        image = self._shade(side, T_cam_phantom)
+        flow, passes = None, 0
+        if motion is not None:
+            flow, motion_px = self._motion(eye, T_mid, motion.T_start, motion.T_end)
+            if motion_px > MIN_BLUR_PX:
+                passes = passes_for(flow, motion_px, eye.size)
+            else:
+                flow = None
+        image = self._shade(side, T_mid if flow is None else motion.T_first[passes])
         if flow is not None:
             w, h = eye.size
             image = motion_blur(image, flow, passes, np.array([w / 2, h / 2]))
