@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import hashlib
-import logging
+import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
@@ -34,8 +34,6 @@ from mocks.world.sensor import Sensor, mask_image
 from mocks.world.truth import WorldTruth, default_truth, home_pose
 from protocol.calibration import StereoCalibration
 from protocol.pose import Pose
-
-log = logging.getLogger(__name__)
 
 NEWTON_STEPS = 4
 REFERENCE_DISTANCE_MM = 100.0
@@ -299,3 +297,6 @@ class StereoWorld:
 def _eye_pool() -> ThreadPoolExecutor:
     """Worker threads shared by all worlds for rendering the second eye."""
     return ThreadPoolExecutor(max_workers=2, thread_name_prefix="world-eye")
+
+
+os.register_at_fork(after_in_child=_eye_pool.cache_clear)  # a forked child has none of the threads
