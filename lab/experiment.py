@@ -136,6 +136,7 @@ def execute_run(
     status, reason = "complete", ""
     streamer = _Streamer(rig, traj, recorder)
     try:
+        rig.camera.discard_queued()
         recorder.write_robot(rig.robot.current_pose())  # the truth at rest, before streaming
         first = rig.camera.read(timeout_s=2.0)
         recorder.write_frame(first)
@@ -155,6 +156,8 @@ def execute_run(
                 tracks += 1
             if t_end is None and not streamer.is_alive():
                 t_end = time.monotonic()
+            if t_end is not None:
+                recorder.write_robot(rig.robot.current_pose())  # truth for the tail frames
             if t_end is not None and frame.meta.t_s > t_end + _TAIL_S:
                 break
         for sample in tracker.flush():

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import socket
+import sys
 from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass, field
@@ -25,6 +26,11 @@ log = logging.getLogger(__name__)
 
 # A grabber delivers a frame some time after its exposure; the lab estimates this, never reads it.
 MOCK_CAPTURE_LATENCY_S = 0.035
+# The mock controller, the renderer and the tracker share one process (and its GIL), which a real
+# rig's controller does not: feedback gaps up to this long are the simulation's, not the link's.
+MOCK_FEEDBACK_TIMEOUT_S = 0.5
+# Shorter GIL time slices, so the 4 ms EGM threads are not starved by the renderer.
+_SWITCH_INTERVAL_S = 0.0005
 
 
 def _free_udp_port() -> int:
@@ -63,6 +69,7 @@ class WorldMount:
 
 
 def _mock_robot(config: RigConfig, stack: ExitStack) -> tuple[Robot, object]:
+    timeout_s = max(config.robot.feedback_timeout_s, MOCK_FEEDBACK_TIMEOUT_S)
     if config.rig == "mock":
         from drivers.abb import AbbRobot
         from mocks.abb import MockIrc5
@@ -72,7 +79,12 @@ def _mock_robot(config: RigConfig, stack: ExitStack) -> tuple[Robot, object]:
             MockIrc5(egm_remote=("127.0.0.1", egm_port), seed=config.mock_seed)
         )
         robot_cfg = config.robot.model_copy(
-            update={"host": "127.0.0.1", "rws_port": controller.rws_port, "egm_port": egm_port}
+            update={
+                "host": "127.0.0.1",
+                "rws_port": controller.rws_port,
+                "egm_port": egm_port,
+                "feedback_timeout_s": timeout_s,
+            }
         )
         return AbbRobot(robot_cfg, config.safety), controller
     from drivers.ur import URRobot
@@ -84,12 +96,16 @@ def _mock_robot(config: RigConfig, stack: ExitStack) -> tuple[Robot, object]:
         else "127.0.0.2"
     )
     controller = stack.enter_context(MockURController(host=host))
-    return URRobot(config.robot.model_copy(update={"host": host}), config.safety), controller
+    robot_cfg = config.robot.model_copy(update={"host": host, "feedback_timeout_s": timeout_s})
+    return URRobot(robot_cfg, config.safety), controller
 
 
 def build_mock_rig(config: RigConfig) -> Rig:
     """Start the mock controller and cameras for `config` and connect the real driver to them."""
     stack = ExitStack()
+    previous_interval = sys.getswitchinterval()
+    sys.setswitchinterval(_SWITCH_INTERVAL_S)
+    stack.callback(sys.setswitchinterval, previous_interval)
     try:
         mount = WorldMount(config.mock_seed, CheckerboardSpec(**config.board.model_dump()))
         world = mount.world()

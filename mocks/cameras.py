@@ -3,8 +3,8 @@
 Closed loop: the frames show wherever the (mock) robot really was when the frame was exposed.
 Runs in real time at the configured fps, or on a simulated clock as fast as rendering allows.
 With `keep_every_frame`, a renderer slower than the frame rate delivers every exposure late instead
-of losing frames while the reader keeps reading (the poses come from the robot's history, so the
-images are still exact); a reader that stays away longer than `away_s` resumes at the present.
+of losing frames (the poses come from the robot's history, so the images are still exact) until
+`discard_queued()` brings it back to the present.
 Fault switches: dropped frames, timestamp jitter, left/right skew and capture latency (a frame
 is stamped `latency_s` after its exposure, as a real grabber does). Frames go through the same
 StereoPairer as the real cameras.
@@ -66,12 +66,9 @@ class MockStereoCamera:
         tolerance_s: float | None = None,
         seed: int = 0,
         keep_every_frame: bool = False,
-        away_s: float = 0.25,
     ) -> None:
         self.fps = fps
         self.keep_every_frame = keep_every_frame
-        self.away_s = away_s
-        self._last_read_s = -float("inf")
         self.faults = faults or CameraFaults()
         self.simulated = simulated
         self._renderer = renderer
@@ -113,8 +110,7 @@ class MockStereoCamera:
         if self._closed:
             raise NoFramesError("camera closed")
         timeout_s = 1.0 if timeout_s is None else timeout_s
-        away = time.monotonic() - self._last_read_s > self.away_s
-        if not self.simulated and (not self.keep_every_frame or away):
+        if not self.simulated and not self.keep_every_frame:
             self._skip_missed_ticks()
         start = self._t0_s + self._tick / self.fps
         while not self._pending:
@@ -126,15 +122,20 @@ class MockStereoCamera:
                 if not self.simulated:
                     time.sleep(max(frame.t_s - time.monotonic(), 0.0))
                 self._pending.extend(self._pairer.push(side, frame))  # type: ignore[arg-type]
-        self._last_read_s = time.monotonic()
         return self._pending.pop(0)
 
-    def _skip_missed_ticks(self) -> None:
+    def _skip_missed_ticks(self, buffered_frames: int = _BUFFERED_FRAMES) -> None:
         """A reader slower than the camera loses frames, as a grabber's full queue does."""
         behind = time.monotonic() - (self._t0_s + self._tick / self.fps + self.faults.latency_s)
-        buffered_s = _BUFFERED_FRAMES / self.fps
+        buffered_s = buffered_frames / self.fps
         if behind > buffered_s:
             self._tick += int((behind - buffered_s) * self.fps)
+
+    def discard_queued(self) -> None:
+        """Drop what is buffered and, in real time, jump to the present exposure."""
+        self._pending.clear()
+        if not self.simulated:
+            self._skip_missed_ticks(buffered_frames=0)
 
     def stats(self) -> PairingStats:
         """Pairing statistics, as for the real cameras."""

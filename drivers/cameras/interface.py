@@ -24,6 +24,10 @@ class StereoCamera(Protocol):
         """Pairs, drops and skew so far."""
         ...
 
+    def discard_queued(self) -> None:
+        """Drop the pairs captured so far, so the next read shows the present (after a move)."""
+        ...
+
     def close(self) -> None:
         """Stop capturing and release the devices."""
         ...

@@ -262,6 +262,14 @@ class V4L2StereoCamera:
                 devices = ", ".join(g.settings.device for g in self._grabbers)
                 raise NoFramesError(f"no stereo pair within {timeout_s:.2f} s from {devices}")
 
+    def discard_queued(self) -> None:
+        """Drop the pairs waiting in the output queue."""
+        while True:
+            try:
+                self._out.get_nowait()
+            except queue.Empty:
+                return
+
     def stats(self) -> PairingStats:
         """Pairing statistics (side-by-side mode counts pairs only)."""
         with self._lock:

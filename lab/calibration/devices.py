@@ -51,4 +51,5 @@ def settle_and_grab(
 ) -> StereoFrame:
     """Wait `settle_s` after a move, then return a pair captured after the wait."""
     sleep(settle_s)
+    camera.discard_queued()
     return fresh_frame(camera, clock())

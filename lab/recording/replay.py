@@ -58,6 +58,9 @@ class ReplayStereoCamera:
         self._pairs += 1
         return frame
 
+    def discard_queued(self) -> None:
+        """A recording has no present to catch up with: nothing to drop."""
+
     def stats(self) -> PairingStats:
         """Pairs replayed so far (the live statistics are in the manifest)."""
         return PairingStats(pairs=self._pairs)

@@ -54,6 +54,9 @@ class BoardCamera:
         self.cal = make_calibration(size=(640, 360), focal_px=600.0, baseline_mm=5.0)
         self.renderer = Renderer(self.cal, BOARD, px_per_mm=8.0)
 
+    def discard_queued(self) -> None:
+        """Nothing is queued: every read renders the present pose."""
+
     def read(self, timeout_s: float | None = None) -> StereoFrame:
         t = time.monotonic()
         meta = FrameMeta(0, t, t)
