@@ -120,3 +120,18 @@ def test_calibrate_run_and_evaluate_end_to_end(rig, tmp_path: Path) -> None:
     } <= set(rows[0])
     assert rows[0]["phantom"] == "tissue" and rows[0]["n_points"] == "9"
     assert evaluation.report.exists() and "error vs velocity" in evaluation.report.read_text()
+
+
+@pytest.mark.slow
+def test_ur_mock_rig_runs_the_same_session_with_comparable_results(tmp_path: Path) -> None:
+    with open_rig(RigConfig(rig="ur-mock", robot={"host": "127.0.0.4"})) as ur_rig:
+        centre = tuple(float(v) for v in ur_rig.home.position_mm)
+        fit = calibrate_rig(
+            ur_rig, tmp_path / "calibration", PoseSetSpec(centre_mm=centre, counts=(3, 2, 2))
+        )
+        outcomes = run_plan(ur_rig, _plan(), tmp_path, "classical")
+    assert [o.status for o in outcomes] == ["complete"]
+    assert fit.held_out is not None and fit.held_out.mean_mm < 0.062
+    evaluation = evaluate_session(tmp_path / "runs", fit, tmp_path)
+    assert abs(evaluation.latency_s - MOCK_CAPTURE_LATENCY_S) < 0.015
+    assert evaluation.results[0].metrics.mean_error_mm < 1.0  # as on the ABB mock rig
