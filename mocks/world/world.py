@@ -200,7 +200,7 @@ class StereoWorld:
         if self._flat:
             h = hu = hv = np.zeros_like(s)
         else:
-            # relief texel of the point at ray parameter s: s * step + base
+            # relief texel (column, row) of the ray point at parameter s: s * (su, sv) + (cu, cv_)
             cu, cv_ = (origin[:2] / RELIEF_TEXEL_MM + self._relief_offset).astype(np.float32)
             su, sv = du / np.float32(RELIEF_TEXEL_MM), dv / np.float32(RELIEF_TEXEL_MM)
             half_dz = dz * np.float32(0.5)
