@@ -7,6 +7,9 @@ exact transformer), "exact" (per-frame encoding with the bit-exact feature cache
 pair (T=2). Timing does not depend on the weights, so random ones are used unless --weights-dir.
 
     python benchmarks/cotracker3.py [--threads 2] [--windows 4] [--weights-dir D]
+
+On a machine shared with other work, wall times swing; with --threads 1 the process-CPU
+seconds printed beside them measure the work itself.
 """
 
 from __future__ import annotations
@@ -48,15 +51,16 @@ def queries_3x3() -> torch.Tensor:
 
 
 def run_online(model: CoTracker3Online, video: torch.Tensor, queries: torch.Tensor, windows: int):
-    """Seconds for each window of a stream, and the final outputs."""
+    """Wall and process-CPU seconds for each window of a stream, and the final outputs."""
     model.init_video_online_processing()
-    times, out = [], None
+    times, cpu, out = [], [], None
     with torch.no_grad():
         for k in range(windows):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             out = model(video[:, k * STEP : k * STEP + WINDOW], queries, iters=ITERS)
             times.append(time.perf_counter() - t0)
-    return times, out
+            cpu.append(time.process_time() - c0)
+    return times, cpu, out
 
 
 def main() -> None:
@@ -89,12 +93,14 @@ def main() -> None:
     for name, cfg in configs.items():
         online.cache_features, online.encoder_batch = cfg["cache"], cfg["batch"]
         online.set_fast(cfg["fast"])
-        times, out = run_online(online, video, queries, args.windows)
-        steady = statistics.median(times[1:])
+        times, cpu, out = run_online(online, video, queries, args.windows)
+        steady, best = statistics.median(times[1:]), min(times[1:])
         results[name] = out
         print(
-            f"online {name:9s}: first window {times[0]:.2f} s, steady {steady:.2f} s/window "
-            f"({STEP / steady:.2f} new frames/s); windows {[round(t, 2) for t in times]}"
+            f"online {name:9s}: first window {times[0]:.2f} s; later windows median "
+            f"{steady:.2f} s ({STEP / steady:.2f} new frames/s), best {best:.2f} s "
+            f"({STEP / best:.2f} new frames/s); all {[round(t, 2) for t in times]}; "
+            f"process CPU s/window {statistics.median(cpu[1:]):.2f}"
         )
     same = all(
         torch.equal(a, b) for a, b in zip(results["reference"], results["exact"], strict=True)
