@@ -26,6 +26,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "lab.cli.recording",
     "lab.cli.sim",
     "lab.cli.experiment",
+    "lab.cli.weights",
 )
 
 
