@@ -102,11 +102,9 @@ def main() -> None:
             f"({STEP / best:.2f} new frames/s); all {[round(t, 2) for t in times]}; "
             f"process CPU s/window {statistics.median(cpu[1:]):.2f}"
         )
-    same = all(
-        torch.equal(a, b) for a, b in zip(results["reference"], results["exact"], strict=True)
-    )
+    ref_diff = (results["exact"][0] - results["reference"][0]).abs().max().item()
     diff = (results["fast"][0] - results["exact"][0]).abs().max().item()
-    print(f"exact == reference outputs bit for bit: {same}; fast vs exact coords {diff:.2e} px")
+    print(f"coords max diff: exact vs reference {ref_diff:.2e} px, fast vs exact {diff:.2e} px")
 
     pair = video[:, [0, 2]]
     for fast in (False, True):

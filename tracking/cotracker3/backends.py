@@ -200,7 +200,7 @@ def make_point_tracker(
     weights: str | Path | None = None,
     device: str = "auto",
     emit: Emit = "window",
-    fast: bool = True,
+    fast: bool = False,
     amp: str | None = None,
 ) -> CoTrackerOnlineTracker:
     """Online tracker from ``scaled_online.pth`` (default weights location unless given)."""
@@ -214,7 +214,7 @@ def make_point_tracker(
 def make_stereo_matcher(
     weights: str | Path | None = None,
     device: str = "auto",
-    fast: bool = True,
+    fast: bool = False,
     amp: str | None = None,
 ) -> CoTrackerStereoMatcher:
     """Stereo matcher from ``scaled_offline.pth`` (default weights location unless given)."""

@@ -63,8 +63,9 @@ class CoTracker3Base(nn.Module):
         self.updateformer = UpdateTransformer(INPUT_DIM, num_virtual_tracks=num_virtual_tracks)
         self.corr_mlp = CorrMlp((2 * corr_radius + 1) ** 4, 384, 256)
         self.register_buffer("time_emb", sincos_time_embedding(INPUT_DIM, window_len))
-        # Frames per encoder call. The encoder treats frames independently and gives bit-identical
-        # features for any batch size; one frame at a time stays in CPU cache and runs faster.
+        # Frames per encoder call (None: all at once, as the reference). Frames are encoded
+        # independently, so this changes float32 rounding at most (nothing, with 2 threads
+        # here); one frame at a time stays in CPU cache: 0.32 vs 0.50 s/frame at 384x512.
         self.encoder_batch: int | None = 1
 
     def set_fast(self, fast: bool = True) -> None:

@@ -45,8 +45,8 @@ class CoTracker3Online(CoTracker3Base):
     Call :meth:`init_video_online_processing`, then ``forward`` with frames
     ``[ind, ind + 16)`` each time 8 new frames have arrived (``ind`` = ``state.ind``).
     With ``cache_features`` (default) the encoder features of frames the previous window
-    already encoded are reused when the frame is bit-identical; since the encoder treats
-    frames independently the outputs are unchanged, bit for bit.
+    already encoded are reused when the frame is bit-identical; with one frame per encoder
+    call (``encoder_batch`` = 1, the default) the outputs are unchanged, bit for bit.
     """
 
     def __init__(self, window_len: int = 16, cache_features: bool = True, **kwargs: int) -> None:
