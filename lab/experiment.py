@@ -23,7 +23,7 @@ from lab.rig import Rig
 from protocol.plan import ExperimentPlan, RunSpec
 from protocol.records import Event, StereoFrame
 from protocol.trajectory import Trajectory, generate_trajectory
-from tracking.backends import make_point_tracker, make_stereo_matcher
+from tracking.backends import Backends, build_backends
 from tracking.masking import mask_frame
 from tracking.queries import centre_template, grid_points
 from tracking.tracker3d import Tracker3D
@@ -92,17 +92,12 @@ class _Streamer(threading.Thread):
             self.error = err
 
 
-def _make_tracker(rig: Rig, backend: str) -> Tracker3D:
+def _make_tracker(rig: Rig, backend: str) -> tuple[Tracker3D, Backends]:
     options = rig.config.tracking
-    kwargs = {}
-    if backend in ("cotracker3", "auto"):
-        kwargs = {
-            "online_weights": options.online_weights,
-            "offline_weights": options.offline_weights,
-        }
-    return Tracker3D(
-        rig.geometry, make_point_tracker(backend, **kwargs), make_stereo_matcher(backend, **kwargs)
+    backends = build_backends(
+        backend, options.online_weights, options.offline_weights, options.device
     )
+    return Tracker3D(rig.geometry, backends.tracker, backends.matcher), backends
 
 
 def execute_run(
@@ -123,15 +118,17 @@ def execute_run(
         update={"grid_size": spec.grid_size, "template_px": spec.template_px, "backend": backend}
     )
     config = rig.config.model_copy(update={"tracking": tracking_cfg})
+    tracker, backends = _make_tracker(rig, backend)
     notes = {
-        "run_meta": asdict(run_meta_from_spec(spec, backend)),
+        "run_meta": asdict(run_meta_from_spec(spec, backends.name)),
         "run_spec": spec.model_dump(mode="json"),
+        "backend_requested": backend,
+        "backend_reason": backends.reason,
         "mask_window_px": list(window) if window else None,
         "rig_kind": rig.kind,
     }
     run_dir = runs_dir / spec.run_id
     recorder = Recorder(run_dir, rig.camera.fps, config=config, calibration=rig.stereo, notes=notes)
-    tracker = _make_tracker(rig, backend)
     frames = tracks = 0
     status, reason = "complete", ""
     streamer = _Streamer(rig, traj, recorder)

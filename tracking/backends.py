@@ -1,14 +1,16 @@
 """Build 2D tracking backends by name: "classical" (OpenCV), "cotracker3", or "auto".
 
-CoTracker3 is imported only when asked for (torch is heavy); "auto" uses it when a CUDA device
-is present and its weights load, and falls back to the classical backend otherwise, saying so
-in the log (CoTracker3 on a CPU is far from real time).
+CoTracker3 is imported only when asked for (torch is heavy). `build_backends` turns a
+configured name into the pair of trackers actually used and says which and why: "auto" takes
+CoTracker3 when both checkpoints are configured and exist, and the classical backend otherwise.
 """
 
 from __future__ import annotations
 
 import importlib
 import logging
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from tracking.classical import EpipolarMatcher, LKTracker
@@ -38,16 +40,6 @@ def _cotracker(factory: str, options: dict[str, Any]) -> Any:
         raise BackendUnavailableError(f"the cotracker3 backend cannot be built: {err}") from err
 
 
-def _auto_cotracker(factory: str, options: dict[str, Any]) -> Any:
-    try:
-        import torch
-    except ImportError as err:
-        raise BackendUnavailableError(f"torch is not installed: {err}") from err
-    if not torch.cuda.is_available():
-        raise BackendUnavailableError("no CUDA device for cotracker3")
-    return _cotracker(factory, options)
-
-
 def _check(name: str) -> None:
     if name not in BACKENDS:
         raise ValueError(f"unknown tracking backend {name!r}; choose one of {', '.join(BACKENDS)}")
@@ -61,7 +53,7 @@ def make_point_tracker(name: str = "classical", **options: Any) -> PointTracker:
     if name == "cotracker3":
         return _cotracker("make_point_tracker", options)
     try:
-        return _auto_cotracker("make_point_tracker", options)
+        return _cotracker("make_point_tracker", options)
     except BackendUnavailableError as err:
         log.info("auto backend: using classical point tracker (%s)", err)
         return LKTracker()
@@ -75,7 +67,46 @@ def make_stereo_matcher(name: str = "classical", **options: Any) -> StereoMatche
     if name == "cotracker3":
         return _cotracker("make_stereo_matcher", options)
     try:
-        return _auto_cotracker("make_stereo_matcher", options)
+        return _cotracker("make_stereo_matcher", options)
     except BackendUnavailableError as err:
         log.info("auto backend: using classical stereo matcher (%s)", err)
         return EpipolarMatcher()
+
+
+@dataclass
+class Backends:
+    """The temporal tracker and stereo matcher of a run, with the backend really used and why."""
+
+    name: str
+    reason: str
+    tracker: PointTracker
+    matcher: StereoMatcher
+
+
+def build_backends(
+    name: str,
+    online_weights: Path | None = None,
+    offline_weights: Path | None = None,
+    device: str = "auto",
+) -> Backends:
+    """Both 2D trackers for backend `name`; "auto" resolves to cotracker3 or classical here."""
+    _check(name)
+    if name == "auto":
+        missing = [
+            label
+            for label, path in (("online", online_weights), ("offline", offline_weights))
+            if path is None or not Path(path).expanduser().is_file()
+        ]
+        if missing:
+            reason = f"auto: classical, CoTracker3 {' and '.join(missing)} weights not configured or absent"
+            log.info(reason)
+            return Backends("classical", reason, LKTracker(), EpipolarMatcher())
+        name, reason = "cotracker3", "auto: cotracker3, both checkpoints configured"
+        log.info(reason)
+    else:
+        reason = f"{name}: as configured"
+    if name == "classical":
+        return Backends(name, reason, LKTracker(), EpipolarMatcher())
+    tracker = _cotracker("make_point_tracker", {"weights": online_weights, "device": device})
+    matcher = _cotracker("make_stereo_matcher", {"weights": offline_weights, "device": device})
+    return Backends(name, reason, tracker, matcher)

@@ -1,0 +1,35 @@
+"""`build_backends`: which 2D trackers a run gets for a configured backend name, and why."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tracking.backends import build_backends
+from tracking.classical import EpipolarMatcher, LKTracker
+
+FIXTURES = Path(__file__).resolve().parents[2] / ".." / "shared" / "fixtures" / "cotracker3"
+
+
+def test_auto_without_both_checkpoints_is_classical_and_says_why(tmp_path: Path) -> None:
+    online = tmp_path / "scaled_online.pth"
+    online.write_bytes(b"x")
+    chosen = build_backends("auto", online, None)
+    assert chosen.name == "classical" and "offline weights" in chosen.reason
+    assert isinstance(chosen.tracker, LKTracker) and isinstance(chosen.matcher, EpipolarMatcher)
+    assert build_backends("classical").reason == "classical: as configured"
+    with pytest.raises(ValueError, match="unknown tracking backend"):
+        build_backends("fast")
+
+
+@pytest.mark.skipif(
+    not FIXTURES.exists(), reason="../shared/fixtures/cotracker3 is not beside the checkout"
+)
+def test_auto_with_both_checkpoints_uses_cotracker3() -> None:
+    pytest.importorskip("torch")
+    chosen = build_backends(
+        "auto", FIXTURES / "online_state_fp16.pt", FIXTURES / "offline_state_fp16.pt", "cpu"
+    )
+    assert chosen.name == "cotracker3" and "both checkpoints" in chosen.reason
+    assert chosen.tracker.latency_frames == 15
