@@ -1,5 +1,6 @@
 """Sparse stereo matching on a rectified pair: ZNCC along the epipolar row with shiftable
-windows, LK sub-pixel refinement, and a left-right consistency check."""
+windows (or, with `aggregate`, semi-global matching on rays ending at each point), LK
+sub-pixel refinement, and a left-right consistency check."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import cv2
 import numpy as np
 
 from tracking.classical.patches import parabola_offsets, to_grey
+from tracking.classical.sgm import aggregate_rays, census, ray_costs, ray_intensity_steps
 from tracking.classical.zncc import row_zncc_batch
 from tracking.interfaces import StereoResult, check_pair, check_points
 
@@ -52,6 +54,14 @@ class EpipolarMatcher:
     min_patch_std: float = 1.0
     fill_occlusions: bool = False
     fill_reach_px: int = 30
+    aggregate: bool = False
+    census_radius: int = 3
+    path_length_px: int = 15
+    path_directions: int = 16
+    p1: float = 10.0
+    p2: float = 120.0
+    p2_gamma: float = 8.0
+    batch_points: int = 256
 
     def match(self, left: np.ndarray, right: np.ndarray, points_xy: np.ndarray) -> StereoResult:
         """Match `points_xy` (left rectified pixels) into the right image."""
@@ -83,19 +93,27 @@ class EpipolarMatcher:
         valid = np.zeros(n, dtype=bool)
         first = "best" if self.windows == "best" else "centred"
         todo = np.arange(n)
-        for mode in (first, "best") if self.windows == "fallback" else (first,):
+        codes = None
+        if self.aggregate:
+            codes = (census(left8, self.census_radius), census(right8, self.census_radius))
+            out, score, valid = self._match_aggregated(images, codes, pts, d_min, d_max)
+            todo = todo[~valid]
+        for mode in (
+            () if self.aggregate else (first, "best") if self.windows == "fallback" else (first,)
+        ):
             o, sc, v = self._match(images, pts[todo], d_min[todo], d_max[todo], mode == "best")
             out[todo], score[todo], valid[todo] = o, sc, v
             todo = todo[~v]
             if len(todo) == 0:
                 break
         if self.fill_occlusions and len(todo):
-            out[todo] = self._fill(images, pts[todo], d_min[todo], d_max[todo], out[todo])
+            out[todo] = self._fill(images, codes, pts[todo], d_min[todo], d_max[todo], out[todo])
         return StereoResult(points_right_xy=out, score=score, valid=valid)
 
     def _fill(
         self,
         images: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+        codes: tuple[np.ndarray, np.ndarray] | None,
         pts: np.ndarray,
         d_min: np.ndarray,
         d_max: np.ndarray,
@@ -111,7 +129,10 @@ class EpipolarMatcher:
         probe = np.column_stack([pts[owner, 0] + dx, pts[owner, 1]])
         inside = (probe[:, 0] >= 0) & (probe[:, 0] <= width - 1)
         owner, dx, probe = owner[inside], dx[inside], probe[inside]
-        o, _, v = self._match(images, probe, d_min[owner], d_max[owner], shifted=True)
+        if codes is None:
+            o, _, v = self._match(images, probe, d_min[owner], d_max[owner], shifted=True)
+        else:
+            o, _, v = self._match_aggregated(images, codes, probe, d_min[owner], d_max[owner])
         disparity = probe[:, 0] - o[:, 0]
         out = current.copy()
         for i in range(len(pts)):
@@ -123,6 +144,85 @@ class EpipolarMatcher:
             if nearest:
                 out[i] = (pts[i, 0] - min(nearest), pts[i, 1])
         return out
+
+    def _match_aggregated(
+        self,
+        images: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+        codes: tuple[np.ndarray, np.ndarray],
+        pts: np.ndarray,
+        d_min: np.ndarray,
+        d_max: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Semi-global matching at each point (nearest pixel), parabola sub-pixel peak, the
+        same aggregation from the right image for the left-right check, then ZNCC score."""
+        left8, right8, left32, right32 = images
+        width = left8.shape[1]
+        px = np.clip(np.rint(pts[:, 0]), 0, width - 1).astype(np.int64)
+        py = np.clip(np.rint(pts[:, 1]), 0, left8.shape[0] - 1).astype(np.int64)
+        lo = np.maximum(np.ceil(d_min), 0).astype(np.int64)
+        hi = np.floor(np.minimum(d_max, px)).astype(np.int64)
+        d, sub, interior = self._sgm(codes, left8, px, py, lo, hi, sign=1)
+        n = len(pts)
+        out = np.full((n, 2), np.nan)
+        found = d >= 0
+        out[found] = np.column_stack([pts[:, 0] - sub, pts[:, 1]])[found]
+        valid = found & interior
+        idx = np.flatnonzero(valid)
+        if len(idx):
+            qx = px[idx] - d[idx]
+            back_hi = np.minimum(hi[idx], width - 1 - qx)
+            codes_r = (codes[1], codes[0])
+            d_back, _, _ = self._sgm(codes_r, right8, qx, py[idx], lo[idx], back_hi, sign=-1)
+            valid[idx] = np.abs(d_back - d[idx]) <= self.lr_tolerance_px
+        score = np.zeros(n)
+        if np.any(found):
+            curves, tpl_std = row_zncc_batch(
+                left32, right32, pts[found], out[found, 0], np.ones(int(found.sum()), int),
+                self.patch_radius,
+            )  # fmt: skip
+            score[found] = curves[:, 0]
+            valid[found] &= tpl_std >= self.min_patch_std
+        if self.refine_lk and np.any(valid):
+            zero = np.zeros((int(valid.sum()), 2))
+            out[valid] = self._refine(left8, right8, pts[valid], out[valid], zero)
+        return out, score, valid
+
+    def _sgm(
+        self,
+        codes: tuple[np.ndarray, np.ndarray],
+        grey: np.ndarray,
+        px: np.ndarray,
+        py: np.ndarray,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        sign: int,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Integer disparity (-1: empty range), sub-pixel disparity and whether the winner lies
+        inside the range, in batches of points (the cost volume grows with the range)."""
+        n = len(px)
+        d = np.full(n, -1, np.int64)
+        sub = np.full(n, np.nan)
+        interior = np.zeros(n, dtype=bool)
+        for start in range(0, n, self.batch_points):
+            sl = slice(start, start + self.batch_points)
+            ok = np.flatnonzero(hi[sl] >= lo[sl]) + start
+            if len(ok) == 0:
+                continue
+            n_disp = int(np.max(hi[ok] - lo[ok])) + 1
+            cost = ray_costs(
+                codes[0], codes[1], px[ok], py[ok], lo[ok], hi[ok], n_disp,
+                self.path_directions, self.path_length_px, sign,
+            )  # fmt: skip
+            steps = ray_intensity_steps(
+                grey, px[ok], py[ok], self.path_directions, self.path_length_px
+            )
+            total = aggregate_rays(cost, steps, self.p1, self.p2, self.p2_gamma)
+            k = np.argmin(total, axis=1)
+            span = hi[ok] - lo[ok] + 1
+            d[ok] = lo[ok] + k
+            sub[ok] = d[ok] + parabola_offsets(-total, k)
+            interior[ok] = ((k > 0) & (k < span - 1)) | (span == 1)
+        return d, sub, interior
 
     def _match(
         self,
