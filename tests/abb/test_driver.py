@@ -109,7 +109,17 @@ def test_follow_matches_the_mock_dynamics(ctl, robot):
 
 
 @pytest.mark.slow
-def test_follow_30_s_at_80_mm_s(ctl, robot):
+def test_follow_30_s_at_80_mm_s(ctl, egm_port):
+    # Mock and driver share this process: allow feedback gaps that only a starved GIL causes.
+    robot = AbbRobot(_config(ctl, egm_port, feedback_timeout_s=0.5), SafetyLimits())
+    robot.connect()
+    try:
+        _follow_30_s(ctl, robot)
+    finally:
+        robot.close()
+
+
+def _follow_30_s(ctl, robot):
     robot.move_to(HOME, 100.0)
     traj = _trajectory(30.0, seed=3)
     t0 = time.monotonic()
