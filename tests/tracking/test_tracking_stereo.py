@@ -65,8 +65,11 @@ def test_bad_input_is_a_clear_error() -> None:
 
 @pytest.fixture(scope="module")
 def motorcycle() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The pair (BGR), its left ground-truth disparity, and the mask of the more textured half
-    of the pixels with valid ground truth (Shi-Tomasi response above the median)."""
+    """The pair (BGR), its left ground-truth disparity (x_right = x_left - d; not finite where
+    there is none), and the mask of the more textured half of the pixels with ground truth:
+    Shi-Tomasi response (5x5) above its median there. Of the measures tried (Shi-Tomasi 3/5/7,
+    intensity variance and gradient energy 3/5/7) it gives the SGBM figures closest to the
+    issue's 88 % answers, 88 % of them within 1 px (89.2 %, 88.9 %)."""
     skdata = pytest.importorskip("skimage.data")
     left_rgb, right_rgb, disp = skdata.stereo_motorcycle()
     left = cv2.cvtColor(left_rgb, cv2.COLOR_RGB2BGR)
@@ -78,8 +81,10 @@ def motorcycle() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return left, right, disp, textured
 
 
-def test_motorcycle_sparse_matcher_beats_sgbm(motorcycle) -> None:
-    """Not yet the 93 % within 1 px the issue asks for: see the printed figures."""
+@pytest.fixture(scope="module")
+def motorcycle_figures(motorcycle) -> dict[str, float]:
+    """SGBM (block 5, HH) on the textured half, and the aggregated sparse matcher with filled
+    occlusions on a fixed sample of 1500 of its points (about 10 % hidden in the right view)."""
     left, right, disp, textured = motorcycle
     sgbm = cv2.StereoSGBM_create(
         minDisparity=0, numDisparities=64, blockSize=5, P1=8 * 3 * 25, P2=32 * 3 * 25,
@@ -87,30 +92,50 @@ def test_motorcycle_sparse_matcher_beats_sgbm(motorcycle) -> None:
     )  # fmt: skip
     dense = sgbm.compute(left, right).astype(np.float32) / 16.0
     answered = textured & (dense >= 0)
-    sgbm_answer_rate = answered.sum() / textured.sum()
-    sgbm_within_1 = float(np.mean(np.abs(dense - disp)[answered] <= 1.0))
-    sgbm_all_within_1 = sgbm_answer_rate * sgbm_within_1
-
     ys, xs = np.nonzero(textured)
-    pick = np.random.default_rng(0).choice(len(xs), 600, replace=False)
+    pick = np.random.default_rng(0).choice(len(xs), 1500, replace=False)
     pts = np.column_stack([xs[pick], ys[pick]]).astype(np.float64)
     res = EpipolarMatcher(
-        patch_radius=3, max_disparity_px=64, windows="best", fill_occlusions=True
-    ).match(left, right, pts)
+        patch_radius=3, max_disparity_px=64, aggregate=True, refine_lk=False,
+        lr_tolerance_px=0.75, fill_occlusions=True, fill_reach_px=72,
+    ).match(left, right, pts)  # fmt: skip
     err = np.abs(pts[:, 0] - res.points_right_xy[:, 0] - disp[ys[pick], xs[pick]])
-    answered_rate = float(np.mean(np.isfinite(err)))
-    within_1 = float(np.mean(err <= 1.0))
-    valid_within_1 = float(np.mean(err[res.valid] <= 1.0))
+    figures = {
+        "sgbm_answers": answered.sum() / textured.sum(),
+        "sgbm_within_1": float(np.mean(np.abs(dense - disp)[answered] <= 1.0)),
+        "answers": float(np.mean(np.isfinite(err))),
+        "within_1": float(np.mean(err <= 1.0)),
+        "valid": float(np.mean(res.valid)),
+        "valid_within_1": float(np.mean(err[res.valid] <= 1.0)),
+    }
     print(
-        f"\nSGBM (block 5, HH): answers {sgbm_answer_rate:.1%}, within 1 px {sgbm_within_1:.1%} "
-        f"of answers ({sgbm_all_within_1:.1%} of all)\n"
-        f"sparse: answers {answered_rate:.1%}, within 1 px {within_1:.1%} of all; "
-        f"valid {res.valid.mean():.1%}, within 1 px {valid_within_1:.1%} of valid"
+        f"\nSGBM (block 5, HH): answers {figures['sgbm_answers']:.1%}, within 1 px "
+        f"{figures['sgbm_within_1']:.1%} of answers\n"
+        f"sparse (aggregate): answers {figures['answers']:.1%}, within 1 px "
+        f"{figures['within_1']:.1%} of all; valid {figures['valid']:.1%}, within 1 px "
+        f"{figures['valid_within_1']:.1%} of valid"
     )
-    assert 0.8 < sgbm_answer_rate < 0.97 and 0.8 < sgbm_within_1 < 0.95  # the baseline holds
-    assert answered_rate == 1.0
-    assert within_1 > sgbm_all_within_1 + 0.05  # better than SGBM over all the points
-    assert valid_within_1 > sgbm_within_1  # and its confident answers beat SGBM's answers
+    return figures
+
+
+def test_motorcycle_sparse_matcher_beats_sgbm(motorcycle_figures) -> None:
+    f = motorcycle_figures
+    assert 0.85 < f["sgbm_answers"] < 0.93 and 0.85 < f["sgbm_within_1"] < 0.92  # the baseline
+    assert f["answers"] == 1.0
+    sgbm_all_within_1 = f["sgbm_answers"] * f["sgbm_within_1"]
+    assert f["within_1"] > sgbm_all_within_1 + 0.07  # better than SGBM over all the points
+    assert f["valid_within_1"] > f["sgbm_within_1"] + 0.04  # and where both claim an answer
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="the issue asks 93 % within 1 px over all the points; measured 88 %: most misses "
+    "are hidden points next to depth edges and thin parts, and visible points where the "
+    "images match a wrong disparity better than the true one",
+)
+def test_motorcycle_sparse_matcher_meets_the_requirement(motorcycle_figures) -> None:
+    assert motorcycle_figures["answers"] == 1.0
+    assert motorcycle_figures["within_1"] >= 0.93
 
 
 def test_occluded_points_are_filled_from_the_background() -> None:
