@@ -15,7 +15,12 @@ import numpy as np
 from drivers.cameras.interface import StereoCamera
 from lab.calibration.board import Board, detect_pair
 from lab.calibration.devices import MovingRobot, settle_and_grab
-from lab.calibration.hand_eye import fit_camera_to_robot, kfold_residuals_mm
+from lab.calibration.hand_eye import (
+    fit_affine,
+    fit_camera_to_robot,
+    kfold_residuals_mm,
+    point_residuals_mm,
+)
 from lab.progress import Progress
 from protocol.calibration import CameraToRobot
 from protocol.errors import ConfigError
@@ -169,12 +174,59 @@ def _split_indices(observations: Sequence[PoseObservation]) -> tuple[np.ndarray,
     return np.setdiff1d(np.arange(len(usable)), held), held
 
 
+# A pose further than this (and than 6 robust sigmas) from a first fit is a gross error
+# (a frame taken in motion, a mis-detected board), not calibration noise: it is left out.
+OUTLIER_FLOOR_MM = 0.5
+
+
+def reject_gross_outliers(observations: Sequence[PoseObservation]) -> tuple[PoseObservation, ...]:
+    """Mark poses far from a first affine fit on the training poses as unusable, with the reason."""
+    usable = [o for o in observations if o.ok]
+    train = [o for o in usable if not o.held_out]
+    if len(train) < 8:
+        return tuple(observations)
+    cam = np.array([o.centre_cam_mm for o in train])
+    robot = np.array([o.reported.position for o in train])  # type: ignore[union-attr]
+    M, offset = fit_affine(cam, robot, None)
+    everyone = np.array([o.centre_cam_mm for o in usable])
+    residual = point_residuals_mm(
+        M,
+        everyone,
+        np.array([o.reported.position for o in usable]),
+        None,
+        offset,  # type: ignore[union-attr]
+    )
+    med = float(np.median(residual))
+    sigma = 1.4826 * float(np.median(np.abs(residual - med)))
+    limit = max(med + 6.0 * sigma, OUTLIER_FLOOR_MM)
+    bad = {o.index: r for o, r in zip(usable, residual, strict=True) if r > limit}
+    for index, r in bad.items():
+        log.warning(
+            "pose %d: %.2f mm from the first fit (limit %.2f mm); left out", index, r, limit
+        )
+    return tuple(
+        replace(
+            o,
+            centre_cam_mm=None,
+            reason=f"outlier: {bad[o.index]:.2f} mm from a first fit (limit {limit:.2f} mm)",
+        )
+        if o.index in bad
+        else o
+        for o in observations
+    )
+
+
 def fit_observations(
     observations: Sequence[PoseObservation], held_out: Sequence[int]
 ) -> CameraToRobotResult:
-    """Fit affine and rigid transforms on the usable observations; `held_out` are pose indices."""
+    """Fit affine and rigid transforms on the usable observations; `held_out` are pose indices.
+
+    Gross outliers are screened out first (`reject_gross_outliers`) and listed as rejected.
+    """
     held_set = {int(i) for i in held_out}
-    marked = tuple(replace(o, held_out=o.index in held_set) for o in observations)
+    marked = reject_gross_outliers(
+        tuple(replace(o, held_out=o.index in held_set) for o in observations)
+    )
     usable = [o for o in marked if o.ok]
     if len(usable) < 8:
         raise ValueError(f"only {len(usable)} poses gave a board detection; need at least 8")
