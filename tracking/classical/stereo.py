@@ -47,9 +47,10 @@ class EpipolarMatcher:
     steps, `p2_gamma`) on `path_directions` rays of `path_length_px` ending at each point; the
     left-right check compares sub-pixel disparities and `score` is the ZNCC of the
     `patch_radius` patch at the answer. It is more accurate next to depth edges and on weak
-    texture (Middlebury motorcycle, textured half: 88 % within 1 px against 84 % for the "best"
-    ZNCC windows, filled occlusions in both) but about 10x slower per point and it transforms
-    both whole images: for offline matching (`stereotap stereo-match`), not the live tracker.
+    texture (Middlebury motorcycle, textured half, occlusions filled: 88 % within 1 px against
+    83 % for "best" ZNCC windows of the same radius) but about 10x slower per point, its cost
+    grows with the disparity range, and it census-transforms both whole images: for offline
+    matching, not the live tracker.
     """
 
     patch_radius: int = 12
