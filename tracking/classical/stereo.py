@@ -15,6 +15,7 @@ from tracking.classical.sgm import aggregate_rays, census, ray_costs, ray_intens
 from tracking.classical.zncc import row_zncc_batch
 from tracking.interfaces import StereoResult, check_pair, check_points
 
+COST_CELLS_PER_BATCH = 1 << 22  # ray cost cells per batch of points (float32, plus temporaries)
 WindowMode = Literal["centred", "fallback", "best"]
 
 
@@ -71,7 +72,6 @@ class EpipolarMatcher:
     p1: float = 15.0
     p2: float = 200.0
     p2_gamma: float = 8.0
-    batch_points: int = 256
 
     def match(self, left: np.ndarray, right: np.ndarray, points_xy: np.ndarray) -> StereoResult:
         """Match `points_xy` (left rectified pixels) into the right image."""
@@ -211,13 +211,16 @@ class EpipolarMatcher:
         sign: int,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Integer disparity (-1: empty range), sub-pixel disparity and whether the winner lies
-        inside the range, in batches of points (the cost volume grows with the range)."""
+        inside the range, in batches of points sized to bound the memory of the cost volume."""
         n = len(px)
         d = np.full(n, -1, np.int64)
         sub = np.full(n, np.nan)
         interior = np.zeros(n, dtype=bool)
-        for start in range(0, n, self.batch_points):
-            sl = slice(start, start + self.batch_points)
+        span_max = int(np.max(hi - lo, initial=0)) + 1
+        per_point = self.path_directions * (self.path_length_px + 1) * span_max
+        batch = max(1, COST_CELLS_PER_BATCH // per_point)
+        for start in range(0, n, batch):
+            sl = slice(start, start + batch)
             ok = np.flatnonzero(hi[sl] >= lo[sl]) + start
             if len(ok) == 0:
                 continue
