@@ -126,12 +126,23 @@ def stereo_match(
     points: Annotated[Path, typer.Option("--points", help="CSV with x,y in left pixels")],
     out: Annotated[Path, typer.Option("--out", help="CSV to write x,y,x_right,y_right,score")],
     backend: Annotated[str, typer.Option("--backend", help=_BACKEND_HELP)] = "classical",
+    aggregate: Annotated[
+        bool,
+        typer.Option(
+            "--aggregate",
+            help="classical only: semi-global aggregation and occlusion fill (offline accuracy, "
+            "about 10x slower)",
+        ),
+    ] = False,
 ) -> None:
     """Find left-image points in the right image of a rectified pair."""
+    if aggregate and backend != "classical":
+        _fail(ValueError("--aggregate applies to the classical backend only"))
+    options = {"aggregate": True, "fill_occlusions": True} if aggregate else {}
     try:
         pts = read_points_csv(points)
         left_img, right_img = read_image(left), read_image(right)
-        result = make_stereo_matcher(backend).match(left_img, right_img, pts)
+        result = make_stereo_matcher(backend, **options).match(left_img, right_img, pts)
     except _ERRORS as err:
         _fail(err)
         return

@@ -45,6 +45,22 @@ def test_stereo_match_writes_the_right_points(tmp_path: Path) -> None:
         assert abs(float(row["y_right"]) - float(row["y"])) < 0.1
 
 
+def test_stereo_match_aggregate_mode(tmp_path: Path) -> None:
+    left = texture((200, 320), seed=13)
+    cv2.imwrite(str(tmp_path / "l.png"), left)
+    cv2.imwrite(str(tmp_path / "r.png"), shifted(left, -17.0, 0.0))
+    pts = _points(tmp_path / "in.csv", [(120, 70), (200, 130)])
+    args = ["stereo-match", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--points", str(pts)]
+    res = _invoke(*args, "--out", str(tmp_path / "out.csv"), "--aggregate")
+    assert res.exit_code == 0, res.output
+    for row in _rows(tmp_path / "out.csv"):
+        assert abs(float(row["x"]) - float(row["x_right"]) - 17.0) < 0.3
+    res = _invoke(
+        *args, "--out", str(tmp_path / "o2.csv"), "--aggregate", "--backend", "cotracker3"
+    )
+    assert res.exit_code == 2 and "classical backend only" in res.output
+
+
 def test_track2d_on_a_folder_of_images(tmp_path: Path) -> None:
     base = texture((240, 320), seed=12)
     frames = tmp_path / "frames"
