@@ -29,6 +29,7 @@ def demo_plan(full: bool = False) -> ExperimentPlan:
         duration_s=4.0,
         settle_s=0.2,
         density_sweep=DensitySweep(grid_sizes=[1, 3, 6, 10]),
+        record_video=False,  # 22 runs of lossless 1080p stereo would take about 25 GB
     )
 
 

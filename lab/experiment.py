@@ -128,7 +128,14 @@ def execute_run(
         "rig_kind": rig.kind,
     }
     run_dir = runs_dir / spec.run_id
-    recorder = Recorder(run_dir, rig.camera.fps, config=config, calibration=rig.stereo, notes=notes)
+    recorder = Recorder(
+        run_dir,
+        rig.camera.fps,
+        config=config,
+        calibration=rig.stereo,
+        notes=notes,
+        codec="HFYU" if plan.record_video else "none",
+    )
     frames = tracks = 0
     status, reason = "complete", ""
     streamer = _Streamer(rig, traj, recorder)

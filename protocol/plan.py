@@ -84,6 +84,9 @@ class ExperimentPlan(BaseModel):
     mask: VirtualMask = Field(default_factory=VirtualMask)
     density_sweep: DensitySweep = Field(default_factory=DensitySweep)
     settle_s: float = Field(default=0.5, ge=0)
+    record_video: bool = Field(
+        default=True, description="store every stereo pair losslessly (about 7 MB a 1080p pair)"
+    )
     seed: int = 0
     calibration: PoseSetSpec = Field(default_factory=PoseSetSpec)
 

@@ -33,7 +33,7 @@ EYES = ("left", "right")
 VIDEO_SUFFIX: dict[str, str] = {"HFYU": ".avi", "raw": ".bgr"}
 
 RunStatus = Literal["running", "complete", "aborted"]
-Codec = Literal["HFYU", "raw"]
+Codec = Literal["HFYU", "raw", "none"]  # "none": timing only, no images
 
 
 def segment_path(run_dir: Path, eye: str, segment: int, codec: Codec = "HFYU") -> Path:

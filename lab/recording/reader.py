@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from lab.recording import format as fmt
+from protocol.errors import ConfigError
 from protocol.io import load_model
 from protocol.records import Event, FrameMeta, RobotSample, StereoFrame, TrackSample
 
@@ -110,6 +111,10 @@ class RunReader:
 
     def frames(self) -> Iterator[StereoFrame]:
         """The recorded pairs, bit-exact, with their original timing; stops at a lost tail."""
+        if self.manifest.video.codec == "none":
+            raise ConfigError(
+                f"{self.run_dir}: recorded without video (codec none); no frames to replay"
+            )
         index = self.frame_index()
         caps: dict[str, cv2.VideoCapture | _RawReader] = {}
         current = -1

@@ -3,7 +3,8 @@
 Frames go through a bounded queue to one writer thread per eye (OpenCV's encoder releases the
 GIL, so the two eyes encode in parallel). Codec "HFYU" (HuffYUV in AVI) halves the size for about
 half a core per 1080p30 eye; codec "raw" appends the BGR bytes (no CPU, 373 MB/s for stereo
-1080p30, and every frame is on disk as soon as it is written). A full queue either blocks the caller (offline use,
+1080p30, and every frame is on disk as soon as it is written); codec "none" keeps the frames'
+timing but no images (for runs that need not be re-tracked: HuffYUV stereo 1080p is about 7 MB a pair). A full queue either blocks the caller (offline use,
 exact recordings) or drops the pair and counts it (live use, capture must not stall).
 """
 
@@ -159,9 +160,11 @@ class Recorder:
             for name in (fmt.FRAMES, fmt.ROBOT, fmt.TRACKS, fmt.EVENTS)
         }
         self._file_locks = {name: threading.Lock() for name in self._files}
-        self._eyes = [
-            _EyeWriter(self.run_dir, eye, fps, max_queue_frames, codec) for eye in fmt.EYES
-        ]
+        self._eyes = (
+            []
+            if codec == "none"
+            else [_EyeWriter(self.run_dir, eye, fps, max_queue_frames, codec) for eye in fmt.EYES]
+        )
 
     def _write_manifest(self) -> None:
         atomic_write_text(self.run_dir / fmt.MANIFEST, self.manifest.model_dump_json(indent=2))
@@ -190,7 +193,7 @@ class Recorder:
                 self.manifest.video.width, self.manifest.video.height = w, h
                 self._write_manifest()
             segment, index = divmod(n, self._segment_frames)
-            for eye, image in zip(self._eyes, (frame.left, frame.right), strict=True):
+            for eye, image in zip(self._eyes, (frame.left, frame.right), strict=False):
                 eye.queue.put((segment, image))
             self._append(fmt.FRAMES, fmt.frame_line(frame.meta, segment, index), "frames")
         return True

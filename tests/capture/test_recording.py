@@ -17,6 +17,7 @@ import pytest
 from drivers.cameras import iter_frames
 from lab.recording import Recorder, RunReader
 from lab.recording.replay import ReplayRobotFeedback, ReplayStereoCamera
+from protocol.errors import ConfigError
 from protocol.pose import Pose
 from protocol.records import Event, FrameMeta, RobotSample, StereoFrame, TrackSample
 from protocol.rig import RigConfig
@@ -145,3 +146,15 @@ def test_writer_killed_with_sigkill_leaves_readable_incomplete_run(tmp_path, cod
         assert len(frames) >= len(logged) - 16  # at most the queued frames are lost
     assert all(f.left[0, 0, 0] == f.meta.seq % 256 for f in frames)
     assert len(reader.robot()) >= 8 * 60
+
+
+def test_a_run_without_video_keeps_timing_and_refuses_replay(tmp_path) -> None:
+    image = np.zeros((8, 8, 3), np.uint8)
+    with Recorder(tmp_path / "run", 30.0, codec="none") as rec:
+        for k in range(3):
+            assert rec.write_frame(StereoFrame(image, image, FrameMeta(k, k / 30, k / 30)))
+    reader = RunReader(tmp_path / "run")
+    assert reader.status == "complete" and len(reader.frame_index()) == 3
+    assert not (tmp_path / "run" / "left").exists()
+    with pytest.raises(ConfigError, match="without video"):
+        next(iter(reader.frames()))
