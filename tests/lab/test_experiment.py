@@ -33,6 +33,7 @@ def _plan(**kw) -> ExperimentPlan:
         "duration_s": 1.5,
         "settle_s": 0.1,
         "density_sweep": DensitySweep(enabled=False),
+        "record_video": False,  # timing, truth and tracks are what these tests read
     }
     return ExperimentPlan(**{**base, **kw})
 
