@@ -22,7 +22,7 @@ log = logging.getLogger(__name__)
 def demo_plan(full: bool = False) -> ExperimentPlan:
     """The reduced protocol (both phantoms, z/xy/xyz, 10/50/80 mm/s, one short run each) or the full one."""
     if full:
-        return ExperimentPlan()
+        return ExperimentPlan(record_video=False)  # with video: about 6 GB per 30 s run
     return ExperimentPlan(
         velocities_mm_s=[10.0, 50.0, 80.0],
         repetitions=1,
