@@ -261,35 +261,6 @@ def _check_targets(poses: Sequence[Pose], speed_mm_s: float, safety: SafetyLimit
         raise ConfigError(f"speed {speed_mm_s} mm/s exceeds safety.max_speed_mm_s")
 
 
-def calibrate_camera_to_robot(
-    robot: MovingRobot,
-    camera: StereoCamera,
-    geometry: StereoGeometry,
-    pose_set: PoseSet,
-    settle_s: float = 0.5,
-    progress: Progress | None = None,
-    *,
-    board: Board,
-    speed_mm_s: float = 20.0,
-    safety: SafetyLimits | None = None,
-    out_dir: Path | None = None,
-    sleep: Callable[[float], None] = time.sleep,
-) -> CameraToRobot:
-    """Run the pose-set routine and return the affine T_robot_cam (saved to `out_dir` if given).
-
-    Poses keep the robot's orientation at the start, as in the paper's translation-only grid, so
-    the unknown flange-to-board offset is absorbed by the fit (see `lab.calibration.hand_eye`).
-    Poses where the board is not found in both views are recorded and left out of the fit.
-    """
-    result = run_camera_to_robot(
-        robot, camera, geometry, pose_set, settle_s, progress,
-        board=board, speed_mm_s=speed_mm_s, safety=safety, sleep=sleep,
-    )  # fmt: skip
-    if out_dir is not None:
-        result.save(out_dir)
-    return result.affine
-
-
 def run_camera_to_robot(
     robot: MovingRobot,
     camera: StereoCamera,
@@ -303,7 +274,12 @@ def run_camera_to_robot(
     safety: SafetyLimits | None = None,
     sleep: Callable[[float], None] = time.sleep,
 ) -> CameraToRobotResult:
-    """The routine of `calibrate_camera_to_robot`, returning both fits and every observation."""
+    """Visit every pose, observe the board, fit affine and rigid T_robot_cam (see CameraToRobotResult).
+
+    Poses keep the robot's orientation at the start, as in the paper's translation-only grid, so
+    the unknown flange-to-board offset is absorbed by the fit (see `lab.calibration.hand_eye`).
+    Poses where the board is not found in both views are recorded and left out of the fit.
+    """
     start = robot.current_pose().pose
     poses = [start.with_position(p) for p in pose_set.positions_mm]
     _check_targets(poses, speed_mm_s, safety)

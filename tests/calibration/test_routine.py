@@ -10,7 +10,7 @@ import pytest
 
 from calibration.synthetic import Renderer, make_calibration
 from lab.calibration.board import Board
-from lab.calibration.routine import calibrate_camera_to_robot
+from lab.calibration.routine import run_camera_to_robot
 from protocol.calibration import CameraToRobot
 from protocol.errors import ConfigError
 from protocol.pose import Pose, rotvec_to_matrix
@@ -86,11 +86,13 @@ def test_routine_recovers_transform_and_records_rejections(tmp_path: Path) -> No
         )
     )
     progress: list[tuple[int, int, str]] = []
-    fit = calibrate_camera_to_robot(
+    result = run_camera_to_robot(
         robot, camera, StereoGeometry(camera.cal), pose_set, 0.0,
         lambda i, n, s: progress.append((i, n, s)),
-        board=BOARD, safety=SafetyLimits(), out_dir=tmp_path, sleep=lambda s: None,
+        board=BOARD, safety=SafetyLimits(), sleep=lambda s: None,
     )  # fmt: skip
+    result.save(tmp_path)
+    fit = result.affine
     assert len(progress) == len(pose_set) and progress[3][2].startswith("board not found")
     assert np.allclose(fit.matrix[:, :3], R_ROBOT_CAM, atol=0.02)
     cam = R_ROBOT_CAM.T @ (np.array([405.0, 3.0, 305.0]) + OFFSET - T_ROBOT_CAM)
@@ -108,7 +110,7 @@ def test_routine_refuses_poses_outside_the_safety_box() -> None:
     camera = BoardCamera(robot, hide_at=set())
     pose_set = make_pose_set(PoseSetSpec(centre_mm=(400, 0, 300), size_mm=(400, 10, 10)))
     with pytest.raises(ConfigError, match="outside the safety workspace"):
-        calibrate_camera_to_robot(
+        run_camera_to_robot(
             robot, camera, StereoGeometry(camera.cal), pose_set, 0.0, None,
             board=BOARD, safety=SafetyLimits(), sleep=lambda s: None,
         )  # fmt: skip
