@@ -40,6 +40,8 @@ class _Roi:
 class LKTracker:
     """Frame-by-frame tracker (a `PointTracker` with no latency).
 
+    LK starts each point at its position moved by its last frame-to-frame step, so fast motion
+    (tens of pixels a frame) leaves only the change of velocity for the pyramid to find.
     Points failing the forward-backward check (> `fb_threshold_px`) are reported invisible and
     re-acquired from the first-frame template when it fits again. With `anchor`, each point is
     re-found each frame by its first-frame patch (ZNCC) within `anchor_search_px` of the
@@ -100,7 +102,7 @@ class LKTracker:
         roi = _Roi.around(np.vstack([self._pts, pred]), reach, grey.shape)
         prev, cur = roi.crop(self._prev), roi.crop(grey)
         p0 = self._pts - roi.origin
-        p1, ok, fb_err = self._forward_backward(prev, cur, p0, p0)
+        p1, ok, fb_err = self._forward_backward(prev, cur, p0, pred - roi.origin)
         new = np.where(ok[:, None], p1 + roi.origin, self._predict_lost(pred, p1 + roi.origin, ok))
         score = np.where(ok, np.exp(-fb_err), 0.0)
         if self.anchor:
