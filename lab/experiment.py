@@ -14,7 +14,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from drivers.robot import RobotError, StreamLog
+from drivers.robot import StreamLog
 from drivers.safety import MotionGuard, SafetyViolation
 from lab.evaluation.run import run_meta_from_spec
 from lab.progress import Progress
@@ -176,7 +176,7 @@ def execute_run(
     except KeyboardInterrupt:
         status, reason = "aborted", "interrupted by the operator"
         raise
-    except (RobotError, OSError, RuntimeError, ValueError) as err:
+    except BaseException as err:  # any failure marks the run aborted, then propagates
         status, reason = "aborted", f"{type(err).__name__}: {err}"
         raise
     finally:

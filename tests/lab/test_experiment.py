@@ -136,3 +136,29 @@ def test_ur_mock_rig_runs_the_same_session_with_comparable_results(tmp_path: Pat
     evaluation = evaluate_session(tmp_path / "runs", fit, tmp_path)
     assert abs(evaluation.latency_s - MOCK_CAPTURE_LATENCY_S) < 0.015
     assert evaluation.results[0].metrics.mean_error_mm < 1.0  # as on the ABB mock rig
+
+
+def test_any_failure_mid_run_leaves_an_aborted_recording_and_a_stopped_robot(
+    rig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    plan = _plan(duration_s=2.0)
+    ((spec, traj),) = planned_trajectories(plan, rig)
+    real_read, calls = rig.camera.read, []
+
+    def failing_read(timeout_s=None):
+        calls.append(1)
+        if len(calls) == 20:
+            raise MemoryError("frame buffer exhausted")
+        return real_read(timeout_s)
+
+    monkeypatch.setattr(rig.camera, "read", failing_read)
+    with pytest.raises(MemoryError):
+        execute_run(rig, spec, traj, plan, tmp_path, "classical")
+    reader = RunReader(tmp_path / spec.run_id)
+    assert (
+        reader.status == "aborted"
+        and "MemoryError: frame buffer exhausted" in reader.manifest.reason
+    )
+    p0 = rig.robot.current_pose().pose.position
+    time.sleep(0.3)
+    assert np.linalg.norm(rig.robot.current_pose().pose.position - p0) < 0.05
