@@ -74,7 +74,30 @@ def observe_frame(
             else ("left view" if left_px is None else "right view")
         )
         return None, 0, f"board not found in {side}"
+    problem = correspondence_problem(geometry, left_px, right_px, board)
+    if problem:
+        return None, len(left_px), problem
     return board_centre_cam(geometry, left_px, right_px), len(left_px), ""
+
+
+def correspondence_problem(
+    geometry: StereoGeometry, left_px: np.ndarray, right_px: np.ndarray, board: Board
+) -> str:
+    """Why the left/right corners do not describe the board (empty when they do).
+
+    Mismatched corner orders triangulate to nonsense (a board hundreds of mm away); two checks
+    catch them: matched corners share a rectified row, and neighbouring corners lie one square apart.
+    """
+    rows = geometry.epipolar_residual_px(
+        geometry.rectify_points(left_px, "left"), geometry.rectify_points(right_px, "right")
+    )
+    if float(np.median(rows)) > 2.0:
+        return f"left/right corners disagree: median epipolar residual {np.median(rows):.1f} px"
+    points = geometry.triangulate(left_px, right_px).reshape(board.rows, board.cols, 3)
+    spacing = float(np.median(np.linalg.norm(np.diff(points, axis=1), axis=2)))
+    if not np.isfinite(spacing) or abs(spacing - board.square_mm) > 0.15 * board.square_mm:
+        return f"triangulated squares are {spacing:.2f} mm, not {board.square_mm:g} mm"
+    return ""
 
 
 @dataclass(frozen=True)
@@ -179,6 +202,22 @@ def _split_indices(observations: Sequence[PoseObservation]) -> tuple[np.ndarray,
 OUTLIER_FLOOR_MM = 0.5
 
 
+def _least_median_affine(
+    cam: np.ndarray, robot: np.ndarray, trials: int = 300, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """The affine fit of random 6-pose subsets with the smallest median residual (LMedS):
+    one wild observation cannot drag it, unlike a least-squares fit on all poses."""
+    rng = np.random.default_rng(seed)
+    best, best_score = fit_affine(cam, robot, None), np.inf
+    for _ in range(trials):
+        pick = rng.choice(len(cam), size=6, replace=False)
+        M, offset = fit_affine(cam[pick], robot[pick], None)
+        score = float(np.median(point_residuals_mm(M, cam, robot, None, offset)))
+        if score < best_score:
+            best, best_score = (M, offset), score
+    return best
+
+
 def reject_gross_outliers(observations: Sequence[PoseObservation]) -> tuple[PoseObservation, ...]:
     """Mark poses far from a first affine fit on the training poses as unusable, with the reason."""
     usable = [o for o in observations if o.ok]
@@ -187,7 +226,7 @@ def reject_gross_outliers(observations: Sequence[PoseObservation]) -> tuple[Pose
         return tuple(observations)
     cam = np.array([o.centre_cam_mm for o in train])
     robot = np.array([o.reported.position for o in train])  # type: ignore[union-attr]
-    M, offset = fit_affine(cam, robot, None)
+    M, offset = _least_median_affine(cam, robot)
     everyone = np.array([o.centre_cam_mm for o in usable])
     residual = point_residuals_mm(
         M,

@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from lab.calibration.routine import PoseObservation, fit_observations
+from lab.calibration.board import Board
+from lab.calibration.routine import PoseObservation, correspondence_problem, fit_observations
 from protocol.pose import Pose, rotvec_to_matrix
 from protocol.poses import PoseSetSpec, make_pose_set
+from tracking.geometry import StereoGeometry
+
+from .synthetic import make_calibration
 
 
 def test_one_gross_outlier_is_left_out_and_listed() -> None:
@@ -25,3 +29,32 @@ def test_one_gross_outlier_is_left_out_and_listed() -> None:
     rejected = [o for o in result.observations if not o.ok]
     assert [o.index for o in rejected] == [7] and rejected[0].reason.startswith("outlier")
     assert result.affine.held_out is not None and result.affine.held_out.mean_mm < 0.1
+
+
+def test_a_wild_observation_cannot_drag_the_screening_fit() -> None:
+    rng = np.random.default_rng(5)
+    poses = make_pose_set(PoseSetSpec(counts=(5, 5, 5)))
+    R = rotvec_to_matrix(np.array([0.3, -2.5, 0.4]))
+    t = np.array([400.0, -20.0, 310.0])
+    observations = []
+    for i, p in enumerate(poses.positions_mm):
+        cam = R.T @ (p - t) + rng.normal(0, 0.01, 3)
+        if i == 114:
+            cam = np.array([-45.7, 59.2, 590.5])  # a mismatched left/right corner order
+        pose = Pose.from_position(p)
+        observations.append(PoseObservation(i, pose, pose, cam, 20))
+    result = fit_observations(observations, poses.held_out)
+    assert [o.index for o in result.observations if not o.ok] == [114]
+    assert result.affine.held_out is not None and result.affine.held_out.mean_mm < 0.05
+
+
+def test_mismatched_corner_orders_are_refused_before_triangulation() -> None:
+    board = Board(5, 4, 2.0)
+    geometry = StereoGeometry(make_calibration(size=(1920, 1080), focal_px=1800.0, baseline_mm=4.5))
+    corners = board.object_points() - board.centre_mm() + np.array([1.0, -2.0, 100.0])
+    left, right = geometry.project(corners)
+    assert correspondence_problem(geometry, left, right, board) == ""
+    mirrored = right.reshape(4, 5, 2)[:, ::-1].reshape(-1, 2)  # each row read backwards
+    assert "not 2 mm" in correspondence_problem(geometry, left, mirrored, board)
+    flipped = right.reshape(4, 5, 2)[::-1].reshape(-1, 2)  # rows upside down
+    assert "epipolar" in correspondence_problem(geometry, left, flipped, board)
