@@ -18,8 +18,9 @@ from lab.evaluation.batch import evaluate_runs
 from lab.evaluation.loader import find_run_dirs, load_run
 from lab.evaluation.metrics import RunResult
 from lab.evaluation.results import write_results_csv
-from lab.experiment import Progress
+from lab.evaluation.run import RunData
 from lab.latency import motion_latency
+from lab.progress import Progress
 from lab.report.markdown import write_report
 from lab.rig import Rig
 from protocol.calibration import CameraToRobot
@@ -61,11 +62,10 @@ class Evaluation:
     report: Path
 
 
-def session_latency_s(run_dirs: list[Path]) -> tuple[float, dict[str, float]]:
+def session_latency_s(runs: list[RunData]) -> tuple[float, dict[str, float]]:
     """Video-to-robot latency: the median over runs of the motion cross-correlation estimate."""
     per_run: dict[str, float] = {}
-    for d in run_dirs:
-        run = load_run(d)
+    for run in runs:
         ok = run.track_valid
         if ok.sum() < 20 or not run.meta.complete:
             continue
@@ -81,10 +81,9 @@ def evaluate_session(
     runs_dir: Path, cam_to_robot: CameraToRobot, out_dir: Path, include_incomplete: bool = False
 ) -> Evaluation:
     """Estimate the latency once for the session, apply it to every run, write results and report."""
-    dirs = find_run_dirs([runs_dir])
-    latency, per_run = session_latency_s(dirs)
+    runs = [load_run(d) for d in find_run_dirs([runs_dir])]
+    latency, per_run = session_latency_s(runs)
     log.info("video-to-robot latency: %.1f ms (median of %d runs)", latency * 1e3, len(per_run))
-    runs = [load_run(d) for d in dirs]
     results, skipped = evaluate_runs(runs, cam_to_robot, latency, include_incomplete)
     write_results_csv(results, Path(out_dir) / "results.csv")
     report = write_report(results, Path(out_dir), [cam_to_robot], skipped)

@@ -13,37 +13,44 @@ from tracking.geometry import StereoGeometry
 from .synthetic import make_calibration
 
 
-def test_one_gross_outlier_is_left_out_and_listed() -> None:
-    rng = np.random.default_rng(3)
-    poses = make_pose_set(PoseSetSpec(counts=(4, 4, 3)))
+def _observations(
+    counts: tuple[int, int, int],
+    noise_mm: float,
+    seed: int,
+    bad: int,
+    bad_cam: np.ndarray,
+    shift: bool,
+) -> tuple[list[PoseObservation], np.ndarray]:
+    """Grid observations through a fixed camera-to-robot transform, one of them (`bad`) corrupted:
+    shifted by `bad_cam` when `shift`, replaced by it otherwise."""
+    rng = np.random.default_rng(seed)
+    poses = make_pose_set(PoseSetSpec(counts=counts))
     R = rotvec_to_matrix(np.array([0.3, -2.5, 0.4]))
     t = np.array([400.0, -20.0, 310.0])
     observations = []
     for i, p in enumerate(poses.positions_mm):
-        cam = R.T @ (p - t) + rng.normal(0, 0.02, 3)
-        if i == 7:
-            cam = cam + np.array([1.5, -6.0, 9.0])  # the board seen mid-move
+        cam = R.T @ (p - t) + rng.normal(0, noise_mm, 3)
+        if i == bad:
+            cam = cam + bad_cam if shift else bad_cam
         pose = Pose.from_position(p)
         observations.append(PoseObservation(i, pose, pose, cam, 20))
-    result = fit_observations(observations, poses.held_out)
+    return observations, poses.held_out
+
+
+def test_one_gross_outlier_is_left_out_and_listed() -> None:
+    # the board seen mid-move
+    observations, held_out = _observations((4, 4, 3), 0.02, 3, 7, np.array([1.5, -6.0, 9.0]), True)
+    result = fit_observations(observations, held_out)
     rejected = [o for o in result.observations if not o.ok]
     assert [o.index for o in rejected] == [7] and rejected[0].reason.startswith("outlier")
     assert result.affine.held_out is not None and result.affine.held_out.mean_mm < 0.1
 
 
 def test_a_wild_observation_cannot_drag_the_screening_fit() -> None:
-    rng = np.random.default_rng(5)
-    poses = make_pose_set(PoseSetSpec(counts=(5, 5, 5)))
-    R = rotvec_to_matrix(np.array([0.3, -2.5, 0.4]))
-    t = np.array([400.0, -20.0, 310.0])
-    observations = []
-    for i, p in enumerate(poses.positions_mm):
-        cam = R.T @ (p - t) + rng.normal(0, 0.01, 3)
-        if i == 114:
-            cam = np.array([-45.7, 59.2, 590.5])  # a mismatched left/right corner order
-        pose = Pose.from_position(p)
-        observations.append(PoseObservation(i, pose, pose, cam, 20))
-    result = fit_observations(observations, poses.held_out)
+    # a mismatched left/right corner order triangulates hundreds of mm away
+    wild = np.array([-45.7, 59.2, 590.5])
+    observations, held_out = _observations((5, 5, 5), 0.01, 5, 114, wild, False)
+    result = fit_observations(observations, held_out)
     assert [o.index for o in result.observations if not o.ok] == [114]
     assert result.affine.held_out is not None and result.affine.held_out.mean_mm < 0.05
 
