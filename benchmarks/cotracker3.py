@@ -1,15 +1,23 @@
 """CoTracker3 speed on CPU: seconds per online window, new frames/s, stereo-pair latency.
 
-Runs three configurations of the online model on a stream of 384x512 windows (16 frames, step
-8, 9 queries): "reference" (the reference's schedule: all 16 frames re-encoded in one batch,
-exact transformer), "exact" (per-frame encoding with the bit-exact feature cache) and "fast"
-(exact + fused attention and the virtual-track shortcut). Then the offline model on a stereo
-pair (T=2). Timing does not depend on the weights, so random ones are used unless --weights-dir.
+Runs four configurations of this implementation's online model on a stream of 384x512 windows
+(16 frames, step 8, 9 queries): "ref-sched" (the reference's schedule: all 16 frames re-encoded
+in one batch, exact transformer), "exact" (per-frame encoding with the bit-exact feature cache),
+"fast" (exact + fused attention and the virtual-track shortcut) and "bf16" (exact under CPU
+bfloat16 autocast: faster where the CPU has bf16 instructions, not equal to the reference).
+Then the offline model on a stereo pair (T=2). Timing does not depend on the weights, so random ones are used unless --weights-dir.
 
     python benchmarks/cotracker3.py [--threads 2] [--windows 4] [--weights-dir D]
 
 On a machine shared with other work, wall times swing; with --threads 1 the process-CPU
 seconds printed beside them measure the work itself.
+
+With --reference-src pointing at a checkout of the reference implementation
+(facebookresearch/co-tracker; the folder that holds its `cotracker` package), the reference
+models are built with the same weights and timed in the same process, on the same video, and
+their outputs are compared with this implementation's:
+
+    python benchmarks/cotracker3.py --reference-src ~/src/co-tracker
 """
 
 from __future__ import annotations
@@ -17,6 +25,7 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -50,11 +59,17 @@ def queries_3x3() -> torch.Tensor:
     return torch.cat([torch.zeros(1, 9, 1), xy], dim=-1)
 
 
-def run_online(model: CoTracker3Online, video: torch.Tensor, queries: torch.Tensor, windows: int):
+def run_online(
+    model: CoTracker3Online,
+    video: torch.Tensor,
+    queries: torch.Tensor,
+    windows: int,
+    bf16: bool = False,
+):
     """Wall and process-CPU seconds for each window of a stream, and the final outputs."""
     model.init_video_online_processing()
     times, cpu, out = [], [], None
-    with torch.no_grad():
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         for k in range(windows):
             t0, c0 = time.perf_counter(), time.process_time()
             out = model(video[:, k * STEP : k * STEP + WINDOW], queries, iters=ITERS)
@@ -69,6 +84,9 @@ def main() -> None:
     parser.add_argument("--windows", type=int, default=4, help="windows per stream (>= 2)")
     parser.add_argument("--repeats", type=int, default=3, help="stereo-pair repetitions")
     parser.add_argument("--weights-dir", type=Path, default=None)
+    parser.add_argument(
+        "--reference-src", type=Path, default=None, help="checkout of the reference co-tracker"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(
@@ -85,15 +103,18 @@ def main() -> None:
     queries = queries_3x3()
 
     configs = {
-        "reference": dict(cache=False, batch=None, fast=False),
+        "ref-sched": dict(cache=False, batch=None, fast=False),
         "exact": dict(cache=True, batch=1, fast=False),
         "fast": dict(cache=True, batch=1, fast=True),
+        "bf16": dict(cache=True, batch=1, fast=False, bf16=True),
     }
     results = {}
     for name, cfg in configs.items():
         online.cache_features, online.encoder_batch = cfg["cache"], cfg["batch"]
         online.set_fast(cfg["fast"])
-        times, cpu, out = run_online(online, video, queries, args.windows)
+        times, cpu, out = run_online(
+            online, video, queries, args.windows, bf16=cfg.get("bf16", False)
+        )
         steady, best = statistics.median(times[1:]), min(times[1:])
         results[name] = out
         print(
@@ -102,14 +123,20 @@ def main() -> None:
             f"({STEP / best:.2f} new frames/s); all {[round(t, 2) for t in times]}; "
             f"process CPU s/window {statistics.median(cpu[1:]):.2f}"
         )
-    ref_diff = (results["exact"][0] - results["reference"][0]).abs().max().item()
+    ref_diff = (results["exact"][0] - results["ref-sched"][0]).abs().max().item()
     diff = (results["fast"][0] - results["exact"][0]).abs().max().item()
-    print(f"coords max diff: exact vs reference {ref_diff:.2e} px, fast vs exact {diff:.2e} px")
+    bf16_diff = (results["bf16"][0].float() - results["exact"][0]).abs().max().item()
+    print(
+        f"coords max diff: exact vs reference {ref_diff:.2e} px, fast vs exact {diff:.2e} px, "
+        f"bf16 vs exact {bf16_diff:.2e} px (random weights; not a parity mode)"
+    )
 
     pair = video[:, [0, 2]]
-    for fast in (False, True):
+    if args.reference_src is not None:
+        compare_with_reference(args, online, offline, video, queries, pair, results["exact"])
+    for name, fast, bf16 in (("exact", False, False), ("fast", True, False), ("bf16", False, True)):
         offline.set_fast(fast)
-        with torch.no_grad():
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             model_t, pred_t = [], []
             for _ in range(args.repeats):
                 t0 = time.perf_counter()
@@ -119,10 +146,51 @@ def main() -> None:
                 OfflinePredictor(offline)(pair, queries)  # + 6x6 support grid, as the backend
                 pred_t.append(time.perf_counter() - t0)
         print(
-            f"stereo pair {'fast' if fast else 'exact'}: model 9 queries "
+            f"stereo pair {name}: model 9 queries "
             f"{statistics.median(model_t):.2f} s, predictor 9+36 tracks "
             f"{statistics.median(pred_t):.2f} s"
         )
+
+
+def compare_with_reference(args, online, offline, video, queries, pair, exact_out) -> None:
+    """Time the reference models (same weights, same inputs) and compare their outputs."""
+    sys.path.insert(0, str(args.reference_src.expanduser().resolve()))
+    from cotracker.models.build_cotracker import build_cotracker
+
+    ref_online = build_cotracker(None, offline=False, window_len=WINDOW).eval()
+    ref_online.load_state_dict(online.state_dict(), strict=True)
+    ref_offline = build_cotracker(None, offline=True, window_len=60).eval()
+    ref_offline.load_state_dict(offline.state_dict(), strict=True)
+
+    ref_online.init_video_online_processing()
+    times, cpu = [], []
+    with torch.no_grad():
+        for k in range(args.windows):
+            t0, c0 = time.perf_counter(), time.process_time()
+            coords, *_ = ref_online(
+                video[:, k * STEP : k * STEP + WINDOW], queries, iters=ITERS, is_online=True
+            )
+            times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+    steady = statistics.median(times[1:])
+    diff = (coords - exact_out[0]).abs().max().item()
+    print(
+        f"online REFERENCE: first window {times[0]:.2f} s; later windows median {steady:.2f} s "
+        f"({STEP / steady:.2f} new frames/s); all {[round(t, 2) for t in times]}; process CPU "
+        f"s/window {statistics.median(cpu[1:]):.2f}; coords max diff vs exact {diff:.2e} px"
+    )
+    ref_t = []
+    with torch.no_grad():
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            ref_coords, *_ = ref_offline(pair, queries, iters=ITERS)
+            ref_t.append(time.perf_counter() - t0)
+        offline.set_fast(False)
+        own = offline(pair, queries, iters=ITERS)[0]
+    print(
+        f"stereo pair REFERENCE: model 9 queries {statistics.median(ref_t):.2f} s; coords max "
+        f"diff vs exact {(ref_coords - own).abs().max().item():.2e} px"
+    )
 
 
 if __name__ == "__main__":
