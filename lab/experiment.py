@@ -95,7 +95,7 @@ class _Streamer(threading.Thread):
 def _make_tracker(rig: Rig, backend: str) -> tuple[Tracker3D, Backends]:
     options = rig.config.tracking
     backends = build_backends(
-        backend, options.online_weights, options.offline_weights, options.device
+        backend, options.online_weights, options.offline_weights, options.device, options.amp
     )
     return Tracker3D(rig.geometry, backends.tracker, backends.matcher), backends
 

@@ -117,6 +117,10 @@ class TrackingConfig(StrictModel):
     online_weights: Path | None = None
     offline_weights: Path | None = None
     device: Literal["cpu", "cuda", "auto"] = "auto"
+    amp: Literal["bf16", "fp16"] | None = Field(
+        default=None,
+        description="CoTracker3 autocast: faster, not equal to float32 (bf16 also on CPU)",
+    )
     grid_size: int = Field(default=3, ge=1, le=20)
     template_px: int = Field(default=100, ge=4)
 

@@ -88,6 +88,7 @@ def build_backends(
     online_weights: Path | None = None,
     offline_weights: Path | None = None,
     device: str = "auto",
+    amp: str | None = None,
 ) -> Backends:
     """Both 2D trackers for backend `name`; "auto" resolves to cotracker3 or classical here."""
     _check(name)
@@ -107,6 +108,10 @@ def build_backends(
         reason = f"{name}: as configured"
     if name == "classical":
         return Backends(name, reason, LKTracker(), EpipolarMatcher())
-    tracker = _cotracker("make_point_tracker", {"weights": online_weights, "device": device})
-    matcher = _cotracker("make_stereo_matcher", {"weights": offline_weights, "device": device})
+    tracker = _cotracker(
+        "make_point_tracker", {"weights": online_weights, "device": device, "amp": amp}
+    )
+    matcher = _cotracker(
+        "make_stereo_matcher", {"weights": offline_weights, "device": device, "amp": amp}
+    )
     return Backends(name, reason, tracker, matcher)

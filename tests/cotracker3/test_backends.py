@@ -9,6 +9,7 @@ import torch
 from tracking.cotracker3.backends import (
     CoTrackerOnlineTracker,
     CoTrackerStereoMatcher,
+    autocast_dtype,
     frame_to_tensor,
     make_point_tracker,
 )
@@ -108,10 +109,23 @@ def test_online_predictor_needs_start(small_online) -> None:
 
 
 def test_autocast_path_runs() -> None:
-    """The bf16 autocast path (meant for CUDA) runs end to end here on CPU and returns float32."""
+    """bf16 autocast runs end to end on CPU, returns float32, and really computes in bf16."""
     torch.manual_seed(0)
     model = CoTracker3Offline(model_resolution=SMALL, num_virtual_tracks=FEW).eval()
     video = torch.from_numpy(np.stack(_frames(2))).permute(0, 3, 1, 2).float()[None]
     queries = torch.tensor([[[0.0, 20.0, 15.0]]])
     pred = OfflinePredictor(model, amp_dtype=torch.bfloat16)(video, queries)
+    exact = OfflinePredictor(model)(video, queries)
     assert pred.tracks.dtype == torch.float32 and torch.isfinite(pred.tracks).all()
+    assert not torch.equal(pred.tracks, exact.tracks)  # a bf16 run is not the float32 run
+
+
+def test_amp_choice_per_device() -> None:
+    """bf16 autocast is honoured on CPU and CUDA; fp16 only on CUDA; anything else refused."""
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert autocast_dtype(None, cpu) is None
+    assert autocast_dtype("bf16", cpu) is torch.bfloat16
+    assert autocast_dtype("fp16", cpu) is None
+    assert autocast_dtype("fp16", cuda) is torch.float16
+    with pytest.raises(ValueError, match="amp must be one of"):
+        autocast_dtype("int8", cpu)

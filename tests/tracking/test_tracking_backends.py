@@ -33,3 +33,19 @@ def test_auto_with_both_checkpoints_uses_cotracker3() -> None:
     )
     assert chosen.name == "cotracker3" and "both checkpoints" in chosen.reason
     assert chosen.tracker.latency_frames == 15
+
+
+@pytest.mark.skipif(
+    not FIXTURES.exists(), reason="../shared/fixtures/cotracker3 is not beside the checkout"
+)
+def test_configured_autocast_reaches_both_models() -> None:
+    torch = pytest.importorskip("torch")
+    chosen = build_backends(
+        "cotracker3",
+        FIXTURES / "online_state_fp16.pt",
+        FIXTURES / "offline_state_fp16.pt",
+        "cpu",
+        amp="bf16",
+    )
+    assert chosen.tracker.predictor.amp_dtype is torch.bfloat16
+    assert chosen.matcher.predictor.amp_dtype is torch.bfloat16

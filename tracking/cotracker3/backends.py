@@ -39,15 +39,16 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
-def _amp(amp: str | None, device: torch.device) -> torch.dtype | None:
-    """Autocast dtype for 'bf16' / 'fp16' (CUDA only; CPU stays float32)."""
+def autocast_dtype(amp: str | None, device: torch.device) -> torch.dtype | None:
+    """Autocast dtype for 'bf16' (CUDA or CPU) / 'fp16' (CUDA only; on CPU it stays float32)."""
     if amp is None:
         return None
     if amp not in AMP_DTYPES:
         raise ValueError(f"amp must be one of {sorted(AMP_DTYPES)} or None, got {amp!r}")
-    if device.type != "cuda":
+    if device.type != "cuda" and amp != "bf16":
         log.info("autocast %s ignored on %s; running float32", amp, device)
         return None
+    log.info("CoTracker3 under %s autocast on %s: faster, not equal to float32", amp, device)
     return AMP_DTYPES[amp]
 
 
@@ -208,7 +209,7 @@ def make_point_tracker(
     model = load_model("online", Path(weights) if weights else None, dev)
     assert isinstance(model, CoTracker3Online)
     model.set_fast(fast)
-    return CoTrackerOnlineTracker(model, emit=emit, amp_dtype=_amp(amp, dev))
+    return CoTrackerOnlineTracker(model, emit=emit, amp_dtype=autocast_dtype(amp, dev))
 
 
 def make_stereo_matcher(
@@ -222,4 +223,4 @@ def make_stereo_matcher(
     model = load_model("offline", Path(weights) if weights else None, dev)
     assert isinstance(model, CoTracker3Offline)
     model.set_fast(fast)
-    return CoTrackerStereoMatcher(model, amp_dtype=_amp(amp, dev))
+    return CoTrackerStereoMatcher(model, amp_dtype=autocast_dtype(amp, dev))
