@@ -1,6 +1,7 @@
 """Sparse stereo matching on a rectified pair: ZNCC along the epipolar row with shiftable
-windows (or, with `aggregate`, semi-global matching on rays ending at each point), LK
-sub-pixel refinement, and a left-right consistency check."""
+windows (or, with `aggregate`, semi-global matching on rays ending at each point; or, with
+`segments`, dense semi-global matching refined by colour-segment planes), LK sub-pixel
+refinement, and a left-right consistency check."""
 
 from __future__ import annotations
 
@@ -10,13 +11,17 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from tracking.classical.dense import dense_disparities, left_right_consistent
 from tracking.classical.patches import parabola_offsets, to_grey
+from tracking.classical.segments import colour_segments, segment_fill
 from tracking.classical.sgm import aggregate_rays, census, ray_costs, ray_intensity_steps
 from tracking.classical.zncc import row_zncc_batch
 from tracking.interfaces import StereoResult, check_pair, check_points
 
 COST_CELLS_PER_BATCH = 1 << 22  # ray cost cells per batch of points (float32, plus temporaries)
 WindowMode = Literal["centred", "fallback", "best"]
+SEGMENT_CONTEXT_ROWS = 48  # rows of dense context above and below the points (segments mode)
+DENSE_P1, DENSE_P2 = 1.0, 10.0  # SGM penalties on the AD-census scale (0..2) of segments mode
 
 
 def window_offsets(radius: int, shifted: bool) -> np.ndarray:
@@ -52,6 +57,14 @@ class EpipolarMatcher:
     83 % for "best" ZNCC windows of the same radius) but about 10x slower per point, its cost
     grows with the disparity range, and it census-transforms both whole images: for offline
     matching, not the live tracker.
+
+    `segments` goes further (offline only, seconds per pair): dense AD-census semi-global
+    matching of the rows around the points in both views (`tracking.classical.dense`), the
+    left-right check at `lr_tolerance_px`, and for the points that fail it the disparity
+    plane of their colour segment (`segment_scale`, `segment_min_size`; see
+    `tracking.classical.segments`), else the background disparity on their row. Every point
+    gets an answer (inside its range); `valid` is the left-right check, texture and score.
+    Needs a finite `max_disparity_px` and scikit-image.
     """
 
     patch_radius: int = 12
@@ -72,6 +85,11 @@ class EpipolarMatcher:
     p1: float = 15.0
     p2: float = 200.0
     p2_gamma: float = 8.0
+    segments: bool = False
+    segment_scale: float = 100.0
+    segment_min_size: int = 30
+    plane_tolerance_px: float = 1.0
+    plane_min_support: float = 0.1
 
     def match(self, left: np.ndarray, right: np.ndarray, points_xy: np.ndarray) -> StereoResult:
         """Match `points_xy` (left rectified pixels) into the right image."""
@@ -97,6 +115,8 @@ class EpipolarMatcher:
         left8, right8 = to_grey(left), to_grey(right)
         left32, right32 = left8.astype(np.float32), right8.astype(np.float32)
         images = (left8, right8, left32, right32)
+        if self.segments:
+            return self._match_segments(left, right, images, pts, d_min, d_max)
         n = len(pts)
         out = np.full((n, 2), np.nan)
         score = np.zeros(n)
@@ -118,6 +138,54 @@ class EpipolarMatcher:
                 break
         if self.fill_occlusions and len(todo):
             out[todo] = self._fill(images, codes, pts[todo], d_min[todo], d_max[todo], out[todo])
+        return StereoResult(points_right_xy=out, score=score, valid=valid)
+
+    def _match_segments(
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        images: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+        pts: np.ndarray,
+        d_min: np.ndarray,
+        d_max: np.ndarray,
+    ) -> StereoResult:
+        """Dense SGM over the rows around the points, segment-plane answers where the
+        left-right check fails, then ZNCC score and texture as in the other modes."""
+        left8, right8, left32, right32 = images
+        if not np.all(np.isfinite(d_max)):
+            raise ValueError("the segments mode needs a finite max_disparity_px")
+        height, width = left8.shape
+        px = np.clip(np.rint(pts[:, 0]), 0, width - 1).astype(np.int64)
+        py = np.clip(np.rint(pts[:, 1]), 0, height - 1).astype(np.int64)
+        lo = int(max(np.floor(d_min.min()), 0))
+        n_disp = int(min(np.ceil(d_max.max()), width - 1)) - lo + 1
+        y0 = max(int(py.min()) - SEGMENT_CONTEXT_ROWS, 0)
+        y1 = min(int(py.max()) + SEGMENT_CONTEXT_ROWS + 1, height)
+        rows = slice(y0, y1)
+        disp_left, disp_right = dense_disparities(
+            left[rows], right[rows], left8[rows], right8[rows], lo, max(n_disp, 1),
+            DENSE_P1, DENSE_P2, self.p2_gamma,
+        )  # fmt: skip
+        consistent = left_right_consistent(disp_left, disp_right, self.lr_tolerance_px)
+        cy = py - y0
+        disparity = disp_left[cy, px]
+        ok = consistent[cy, px]
+        todo = np.flatnonzero(~ok)
+        if len(todo):
+            labels = colour_segments(left[rows], self.segment_scale, self.segment_min_size)
+            filled = segment_fill(
+                disp_left, consistent, labels, px[todo], cy[todo],
+                self.plane_tolerance_px, self.plane_min_support,
+            )  # fmt: skip
+            disparity[todo] = np.where(np.isfinite(filled), filled, disparity[todo])
+        inside = (disparity >= d_min) & (disparity <= d_max)
+        disparity = np.clip(disparity, d_min, d_max)
+        out = np.column_stack([pts[:, 0] - disparity, pts[:, 1]])
+        curves, tpl_std = row_zncc_batch(
+            left32, right32, pts, out[:, 0], np.ones(len(pts), int), self.patch_radius
+        )
+        score = curves[:, 0]
+        valid = ok & inside & (tpl_std >= self.min_patch_std) & (score >= self.min_score)
         return StereoResult(points_right_xy=out, score=score, valid=valid)
 
     def _fill(
