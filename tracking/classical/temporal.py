@@ -12,6 +12,11 @@ from tracking.classical.patches import parabola_peak, to_grey
 from tracking.interfaces import TrackResult, check_points
 
 _LK_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
+_GROUP_HALF_MAX_PX = 64  # the group template covers at most 128 x 128 px around its centre
+_SCALE_GAIN = 0.5  # share of the fitted scale change taken each frame
+_SCALE_STEP = 0.02  # largest scale change a frame
+_SCALE_RANGE = (0.6, 1.6)  # the group's image scale relative to the first frame
+_COAST_DAMPING = 0.5  # velocity kept a frame while the group is not seen
 
 
 @dataclass
@@ -37,33 +42,68 @@ class _Roi:
 
 
 @dataclass
+class _Group:
+    """The query points as one rigid group: centre, scale and velocity in the image, with the
+    first frame's appearance of the group as a template (half resolution)."""
+
+    template: np.ndarray
+    offsets0: np.ndarray
+    centre: np.ndarray
+    scale: float = 1.0
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    misses: int = 0
+
+    def predict(self, centre: np.ndarray | None = None, scale: float | None = None) -> np.ndarray:
+        """Point positions the group model puts at `centre` and `scale` (default: current)."""
+        c = self.centre if centre is None else centre
+        return c + (self.scale if scale is None else scale) * self.offsets0
+
+    def fit(self, pts: np.ndarray, use: np.ndarray) -> tuple[np.ndarray, float]:
+        """Centre and scale putting the model on `pts[use]` (least squares, no rotation); the
+        scale follows the fit slowly and by at most `_SCALE_STEP` a frame, so that a few points
+        in wrong places cannot shrink or blow up the group."""
+        o, p = self.offsets0[use], pts[use]
+        spread = float(np.sum((o - o.mean(axis=0)) ** 2))
+        scale = self.scale
+        if len(o) >= 3 and spread > 1.0:
+            fitted = float(np.sum((p - p.mean(axis=0)) * (o - o.mean(axis=0))) / spread)
+            step = np.clip(_SCALE_GAIN * (fitted - scale), -_SCALE_STEP, _SCALE_STEP)
+            scale = float(np.clip(scale * (1.0 + step / scale), *_SCALE_RANGE))
+        return np.mean(p - scale * o, axis=0), scale
+
+
+@dataclass
 class LKTracker:
     """Frame-by-frame tracker (a `PointTracker` with no latency).
 
-    LK starts each point at its position moved by its last frame-to-frame step, so fast motion
-    (tens of pixels a frame) leaves only the change of velocity for the pyramid to find.
-    Points failing the forward-backward check (> `fb_threshold_px`) are reported invisible and
-    re-acquired from the first-frame template when it fits again. With `anchor`, each point is
-    re-found each frame by its first-frame patch (ZNCC) within `anchor_search_px` of the
-    frame-to-frame estimate, so the track is tied to the first frame and does not drift.
+    The query points move nearly rigidly over one frame, so they are tracked as a group first:
+    the group's first-frame template is found by ZNCC within `group_search_px` (plus the last
+    frame's motion) of its velocity-predicted place, which survives sharp turns of fast motion
+    (tens of pixels a frame) that a per-point prediction overshoots. LK then starts each point
+    from its own position moved by the group's step. Points failing the forward-backward check
+    (> `fb_threshold_px`) or straying more than `group_tolerance_px` from the group model are
+    re-seeded where the model puts them and reported invisible unless their first-frame patch
+    is found there. With `anchor`, each point is re-found each frame by its first-frame patch
+    (ZNCC) near the estimate, so the track is tied to the first frame and does not drift.
     """
 
     win_size: int = 21
     max_level: int = 3
     fb_threshold_px: float = 1.0
     anchor: bool = True
-    anchor_refine_px: int = 3
     anchor_near_px: int = 6
     anchor_points_per_frame: int = 36
-    anchor_search_px: int = 32
     anchor_patch_px: int = 48
     min_anchor_score: float = 0.5
+    group_search_px: int = 48
+    group_max_search_px: int = 160
+    group_min_score: float = 0.7
+    group_tolerance_px: float = 6.0
     latency_frames: int = 0
     _patches: np.ndarray | None = field(default=None, repr=False)
-    _half_patches: np.ndarray | None = field(default=None, repr=False)
+    _group: _Group | None = field(default=None, repr=False)
     _prev: np.ndarray | None = field(default=None, repr=False)
     _pts: np.ndarray | None = field(default=None, repr=False)
-    _velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
     _index: int = field(default=0, repr=False)
 
     def initialize(self, frame: np.ndarray, points_xy: np.ndarray) -> TrackResult:
@@ -71,24 +111,23 @@ class LKTracker:
         pts = check_points(points_xy, frame.shape, "query points")
         grey = to_grey(frame)
         s = self.anchor_patch_px | 1
-        half = cv2.pyrDown(grey)
-        hs = (self.anchor_patch_px // 2) | 1
         self._patches = np.stack(
             [cv2.getRectSubPix(grey, (s, s), (float(x), float(y))) for x, y in pts]
         )
-        self._half_patches = np.stack(
-            [cv2.getRectSubPix(half, (hs, hs), (float(x) / 2, float(y) / 2)) for x, y in pts]
-        )
+        centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+        half = int(np.clip(np.abs(pts - centre).max() + 16, 24, _GROUP_HALF_MAX_PX))
+        size = 4 * (half // 2)
+        crop = cv2.getRectSubPix(grey, (size, size), (float(centre[0]), float(centre[1])))
+        self._group = _Group(cv2.pyrDown(crop), pts - centre, centre.copy())
         self._prev = grey.copy()
         self._pts = pts.copy()
-        self._velocity = np.zeros_like(pts)
         self._index = 0
         n = len(pts)
         return TrackResult(0, pts.copy(), np.ones(n, dtype=bool), np.ones(n))
 
     def update(self, frame: np.ndarray) -> list[TrackResult]:
         """Track into the next frame; returns exactly one result."""
-        if self._prev is None or self._pts is None:
+        if self._prev is None or self._pts is None or self._group is None:
             raise RuntimeError("LKTracker.update called before initialize")
         if frame.shape[:2] != self._prev.shape[:2]:
             raise ValueError(
@@ -96,41 +135,92 @@ class LKTracker:
                 f"{self._prev.shape[1]}x{self._prev.shape[0]}"
             )
         grey = to_grey(frame)
+        group = self._group
         self._index += 1
-        pred = self._pts + self._velocity
+        found = self._find_group(grey)
+        step = (found if found is not None else group.centre + group.velocity) - group.centre
+        pred = self._pts + step
         reach = self.win_size * (2**self.max_level)
         roi = _Roi.around(np.vstack([self._pts, pred]), reach, grey.shape)
         prev, cur = roi.crop(self._prev), roi.crop(grey)
-        p0 = self._pts - roi.origin
-        p1, ok, fb_err = self._forward_backward(prev, cur, p0, pred - roi.origin)
-        new = np.where(ok[:, None], p1 + roi.origin, self._predict_lost(pred, p1 + roi.origin, ok))
+        p1, ok, fb_err = self._forward_backward(
+            prev, cur, self._pts - roi.origin, pred - roi.origin
+        )
+        new = np.where(ok[:, None], p1 + roi.origin, pred)
         score = np.where(ok, np.exp(-fb_err), 0.0)
+        centre, consistent = self._consensus(new, ok, found)
+        seeded = ~consistent
+        new[seeded] = group.predict(centre)[seeded]
         if self.anchor:
-            new, anchored = self._anchor(grey, new, ok)
-            score = np.where(anchored & ~ok, 0.5, score)
-            ok = ok | anchored
+            new, anchored, looked = self._anchor(grey, new, consistent)
+            score = np.where(anchored & seeded, 0.5, score)
+            ok = anchored | (consistent & ~looked)
+        else:
+            ok = consistent
         h, w = grey.shape[:2]
+        if np.any(ok):
+            centre, group.scale = group.fit(new, ok)
+            group.velocity = centre - group.centre
+            group.misses = 0
+        else:  # nothing confirmed where the group is: coast on the damped velocity
+            group.velocity = _COAST_DAMPING * group.velocity
+            centre = group.centre + group.velocity
+            new = group.predict(centre)
+            group.misses += 1
+        speed = float(np.linalg.norm(group.velocity))
+        if speed > self.group_max_search_px:
+            group.velocity *= self.group_max_search_px / speed
+        group.centre = np.clip(centre, 0.0, [w - 1.0, h - 1.0])
         inside = (new[:, 0] >= 0) & (new[:, 0] <= w - 1) & (new[:, 1] >= 0) & (new[:, 1] <= h - 1)
-        new = np.where(inside[:, None], new, self._pts)
-        step = new - self._pts
-        if np.any(ok & inside):
-            step = np.where((ok & inside)[:, None], step, np.median(step[ok & inside], axis=0))
-        self._velocity = step
-        self._pts = new
+        self._pts = np.column_stack([np.clip(new[:, 0], 0, w - 1), np.clip(new[:, 1], 0, h - 1)])
         self._prev = grey
         visible = ok & inside
         return [TrackResult(self._index, self._pts.copy(), visible, np.where(visible, score, 0.0))]
 
-    def _predict_lost(self, pred: np.ndarray, tracked: np.ndarray, ok: np.ndarray) -> np.ndarray:
-        """Positions for points LK lost: carried by the similarity motion of the tracked ones."""
-        if np.count_nonzero(ok) < 3:
-            return pred
-        M, _ = cv2.estimateAffinePartial2D(
-            self._pts[ok].astype(np.float32), tracked[ok].astype(np.float32)
-        )
-        if M is None:
-            return pred
-        return self._pts @ M[:, :2].T + M[:, 2]
+    def _find_group(self, grey: np.ndarray) -> np.ndarray | None:
+        """Centre of the group's first-frame template near its predicted place (ZNCC at half
+        resolution, scaled to the group's current size), or None where it is not found."""
+        group = self._group
+        assert group is not None
+        speed = float(np.linalg.norm(group.velocity))
+        radius = self.group_search_px + speed if group.misses == 0 else self.group_max_search_px
+        radius = int(min(radius, self.group_max_search_px)) // 2
+        tpl = group.template
+        if abs(group.scale - 1.0) > 0.02:
+            side = max(round(tpl.shape[0] * group.scale), 8)
+            tpl = cv2.resize(tpl, (side, side), interpolation=cv2.INTER_AREA)
+        side = tpl.shape[0] + 2 * radius
+        c = group.centre + group.velocity
+        crop = cv2.getRectSubPix(grey, (2 * side, 2 * side), (float(c[0]), float(c[1])))
+        res = cv2.matchTemplate(cv2.pyrDown(crop), tpl, cv2.TM_CCOEFF_NORMED)
+        iy, ix = np.unravel_index(int(np.argmax(res)), res.shape)
+        if res[iy, ix] < self.group_min_score:
+            return None
+        if not (0 < ix < res.shape[1] - 1 and 0 < iy < res.shape[0] - 1):
+            return None
+        dx, dy = parabola_peak(res[iy], ix), parabola_peak(res[:, ix], iy)
+        tpl_centre = 0.5 * (group.template.shape[0] - 0.5) * tpl.shape[0] / group.template.shape[0]
+        return c + 0.5 - side + 2.0 * (np.array([ix + dx, iy + dy]) + tpl_centre)
+
+    def _consensus(
+        self, pts: np.ndarray, ok: np.ndarray, found: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Group centre this frame and the tracked points within `group_tolerance_px` of the
+        model there. The template's place wins where it was found: under motion blur LK can
+        slide several points the same wrong way, which a vote among them would follow."""
+        group = self._group
+        assert group is not None
+        votes = pts - group.scale * group.offsets0
+        if found is not None:
+            centre = found
+        elif np.any(ok):
+            centre = np.median(votes[ok], axis=0)
+        else:
+            return group.centre + group.velocity, np.zeros(len(pts), dtype=bool)
+        agree = ok & (np.linalg.norm(votes - centre, axis=1) <= self.group_tolerance_px)
+        if np.any(agree):
+            centre = np.mean(votes[agree], axis=0)
+        return centre, ok & (np.linalg.norm(votes - centre, axis=1) <= self.group_tolerance_px)
 
     def flush(self) -> list[TrackResult]:
         """Nothing is ever pending."""
@@ -165,27 +255,19 @@ class LKTracker:
         return p1, st1 & st2 & (fb_err <= self.fb_threshold_px), fb_err
 
     def _anchor(
-        self, grey: np.ndarray, pts: np.ndarray, ok: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Re-find each point's first-frame patch near its estimate: sub-pixel ZNCC within
-        `anchor_near_px` where LK held, else (or when that fails) a coarse ZNCC search at half
-        resolution over `anchor_search_px` first. ZNCC ignores gain and offset, so shading
-        changes with distance do not bias it. With many points, those LK holds are re-found in
-        turns of at most `anchor_points_per_frame`."""
+        self, grey: np.ndarray, pts: np.ndarray, held_by_lk: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Re-find each point's first-frame patch (sub-pixel ZNCC within `anchor_near_px`); ZNCC
+        ignores gain and offset, so shading changes with distance do not bias it. Points LK
+        holds are re-found in turns of at most `anchor_points_per_frame`, the others every frame.
+        Returns the positions, which points were re-found and which were looked for."""
         out = pts.copy()
         held = np.zeros(len(pts), dtype=bool)
         stride = -(-len(pts) // self.anchor_points_per_frame)
-        due = ~ok | (np.arange(len(pts)) % stride == self._index % stride)
-        near = np.flatnonzero(ok & due)
-        out[near], held[near] = self._fine(grey, pts[near], near, self.anchor_near_px)
-        far = np.flatnonzero(due & ~held)
-        if len(far):
-            coarse, zncc = self._relocate(grey, pts[far], far)
-            fine, fine_ok = self._fine(grey, coarse, far, self.anchor_refine_px)
-            fine_ok &= zncc >= self.min_anchor_score
-            out[far[fine_ok]] = fine[fine_ok]
-            held[far] = fine_ok
-        return np.where(held[:, None], out, pts), held
+        due = ~held_by_lk | (np.arange(len(pts)) % stride == self._index % stride)
+        idx = np.flatnonzero(due)
+        out[idx], held[idx] = self._fine(grey, pts[idx], idx, self.anchor_near_px)
+        return np.where(held[:, None], out, pts), held, due
 
     def _fine(
         self, grey: np.ndarray, pts: np.ndarray, idx: np.ndarray, radius: int
@@ -208,33 +290,3 @@ class LKTracker:
             out[k] = c + np.array([ix - radius + dx, iy - radius + dy])
             good[k] = True
         return out, good
-
-    def _relocate(
-        self, grey: np.ndarray, pts: np.ndarray, idx: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Best ZNCC match of the first-frame patches `idx` within `anchor_search_px` of `pts`,
-        searched at half resolution."""
-        assert self._half_patches is not None
-        r = max(self.anchor_search_px // 2, 1)
-        s = self._half_patches.shape[1]
-        margin = 2 * (r + s) + 4
-        lo = 2 * np.floor((pts.min(axis=0) - margin) / 2)
-        hi = pts.max(axis=0) + margin
-        size = tuple(int(v) for v in 2 * np.ceil((hi - lo) / 2))
-        crop = cv2.getRectSubPix(
-            grey, size, tuple(float(v) for v in lo + 0.5 * (np.array(size) - 1))
-        )
-        half = cv2.pyrDown(crop)
-        out = pts.copy()
-        score = np.zeros(len(pts))
-        for i, (j, p) in enumerate(zip(idx, pts, strict=True)):
-            tpl = self._half_patches[j]
-            c = (p - lo) / 2
-            search = cv2.getRectSubPix(half, (s + 2 * r, s + 2 * r), (c[0], c[1]))
-            res = cv2.matchTemplate(search, tpl, cv2.TM_CCOEFF_NORMED)
-            iy, ix = np.unravel_index(int(np.argmax(res)), res.shape)
-            dx = parabola_peak(res[iy], ix)
-            dy = parabola_peak(res[:, ix], iy)
-            out[i] = lo + 2 * (c + np.array([ix - r + dx, iy - r + dy]))
-            score[i] = float(res[iy, ix])
-        return out, score
