@@ -134,11 +134,32 @@ def stereo_match(
             "about 10x slower)",
         ),
     ] = False,
+    segments: Annotated[
+        bool,
+        typer.Option(
+            "--segments",
+            help="classical only: dense semi-global matching with colour-segment planes for "
+            "occluded and inconsistent points (offline accuracy, seconds per pair; needs "
+            "--max-disparity and scikit-image)",
+        ),
+    ] = False,
+    max_disparity: Annotated[
+        float | None,
+        typer.Option("--max-disparity", help="classical only: largest disparity searched (px)"),
+    ] = None,
 ) -> None:
     """Find left-image points in the right image of a rectified pair."""
-    if aggregate and backend != "classical":
-        _fail(ValueError("--aggregate applies to the classical backend only"))
-    options = {"aggregate": True, "fill_occlusions": True} if aggregate else {}
+    if (aggregate or segments or max_disparity is not None) and backend != "classical":
+        _fail(
+            ValueError(
+                "--aggregate, --segments and --max-disparity apply to the classical backend only"
+            )
+        )
+    options: dict[str, object] = {"aggregate": True, "fill_occlusions": True} if aggregate else {}
+    if segments:
+        options = {"segments": True, "patch_radius": 3, "refine_lk": False, "lr_tolerance_px": 0.5}
+    if max_disparity is not None:
+        options["max_disparity_px"] = max_disparity
     try:
         pts = read_points_csv(points)
         left_img, right_img = read_image(left), read_image(right)

@@ -92,14 +92,13 @@ def motorcycle_figures(motorcycle) -> dict[str, float]:
     )  # fmt: skip
     dense = sgbm.compute(left, right).astype(np.float32) / 16.0
     answered = textured & (dense >= 0)
-    ys, xs = np.nonzero(textured)
-    pick = np.random.default_rng(0).choice(len(xs), 1500, replace=False)
-    pts = np.column_stack([xs[pick], ys[pick]]).astype(np.float64)
+    pts = _sample(textured, 0)
     res = EpipolarMatcher(
         patch_radius=3, max_disparity_px=64, aggregate=True, refine_lk=False,
         lr_tolerance_px=0.75, fill_occlusions=True, fill_reach_px=72,
     ).match(left, right, pts)  # fmt: skip
-    err = np.abs(pts[:, 0] - res.points_right_xy[:, 0] - disp[ys[pick], xs[pick]])
+    x, y = pts[:, 0].astype(int), pts[:, 1].astype(int)
+    err = np.abs(pts[:, 0] - res.points_right_xy[:, 0] - disp[y, x])
     figures = {
         "sgbm_answers": answered.sum() / textured.sum(),
         "sgbm_within_1": float(np.mean(np.abs(dense - disp)[answered] <= 1.0)),
@@ -127,15 +126,59 @@ def test_motorcycle_sparse_matcher_beats_sgbm(motorcycle_figures) -> None:
     assert f["valid_within_1"] > f["sgbm_within_1"] + 0.04  # and where both claim an answer
 
 
+def _sample(textured: np.ndarray, seed: int) -> np.ndarray:
+    ys, xs = np.nonzero(textured)
+    pick = np.random.default_rng(seed).choice(len(xs), 1500, replace=False)
+    return np.column_stack([xs[pick], ys[pick]]).astype(np.float64)
+
+
+@pytest.fixture(scope="module")
+def segment_figures(motorcycle) -> dict[int, dict[str, float]]:
+    """The segments mode on the sample of `motorcycle_figures` (seed 0) and on three other
+    seeds' samples, so that a figure tuned to one sample would show."""
+    left, right, disp, textured = motorcycle
+    matcher = EpipolarMatcher(
+        patch_radius=3, max_disparity_px=64, refine_lk=False, lr_tolerance_px=0.5, segments=True
+    )
+    figures = {}
+    for seed in (0, 1, 2, 3):
+        pts = _sample(textured, seed)
+        res = matcher.match(left, right, pts)
+        x, y = pts[:, 0].astype(int), pts[:, 1].astype(int)
+        err = np.abs(pts[:, 0] - res.points_right_xy[:, 0] - disp[y, x])
+        figures[seed] = {
+            "answers": float(np.mean(np.isfinite(err))),
+            "within_1": float(np.mean(err <= 1.0)),
+            "valid": float(np.mean(res.valid)),
+            "valid_within_1": float(np.mean(err[res.valid] <= 1.0)),
+        }
+        f = figures[seed]
+        print(
+            f"\nsparse (segments), seed {seed}: answers {f['answers']:.1%}, within 1 px "
+            f"{f['within_1']:.1%} of all; valid {f['valid']:.1%}, within 1 px "
+            f"{f['valid_within_1']:.1%} of valid"
+        )
+    return figures
+
+
+def test_motorcycle_segments_mode_beats_the_aggregate_mode(
+    motorcycle_figures, segment_figures
+) -> None:
+    for f in segment_figures.values():
+        assert f["answers"] == 1.0
+        assert f["within_1"] > 0.89 and f["valid_within_1"] > 0.94
+    assert segment_figures[0]["within_1"] > motorcycle_figures["within_1"] + 0.01
+
+
 @pytest.mark.xfail(
     strict=True,
-    reason="the issue asks 93 % within 1 px over all the points; measured 88 %: most misses "
-    "are hidden points next to depth edges and thin parts, and visible points where the "
-    "images match a wrong disparity better than the true one",
+    reason="the issue asks 93 % within 1 px over all the points; the segments mode reaches "
+    "90-91 % (seeds 0-3): about half the points hidden in the right view (9 % of the sample) "
+    "still miss, mostly next to thin or fattened foreground edges, and 4 % of the visible ones",
 )
-def test_motorcycle_sparse_matcher_meets_the_requirement(motorcycle_figures) -> None:
-    assert motorcycle_figures["answers"] == 1.0
-    assert motorcycle_figures["within_1"] >= 0.93
+def test_motorcycle_sparse_matcher_meets_the_requirement(segment_figures) -> None:
+    assert segment_figures[0]["answers"] == 1.0
+    assert segment_figures[0]["within_1"] >= 0.93
 
 
 def test_occluded_points_are_filled_from_the_background() -> None:
