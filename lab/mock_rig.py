@@ -100,6 +100,12 @@ def _mock_robot(config: RigConfig, stack: ExitStack) -> tuple[Robot, object]:
     return URRobot(robot_cfg, config.safety), controller
 
 
+def _board_centre(mount: WorldMount) -> tuple[float, float, float]:
+    """Where the simulated board sits on the flange, to the mm, as one would measure it."""
+    centre = mount.world("checkerboard").truth.T_flange_phantom[:3, 3]
+    return tuple(float(v) for v in np.round(centre))  # type: ignore[return-value]
+
+
 def build_mock_rig(config: RigConfig) -> Rig:
     """Start the mock controller and cameras for `config` and connect the real driver to them."""
     stack = ExitStack()
@@ -107,7 +113,10 @@ def build_mock_rig(config: RigConfig) -> Rig:
     sys.setswitchinterval(_SWITCH_INTERVAL_S)
     stack.callback(sys.setswitchinterval, previous_interval)
     try:
-        mount = WorldMount(config.mock_seed, CheckerboardSpec(**config.board.model_dump()))
+        mount = WorldMount(
+            config.mock_seed,
+            CheckerboardSpec(**config.board.model_dump(exclude={"centre_tool_mm"})),
+        )
         world = mount.world()
         robot, controller = _mock_robot(config, stack)
         robot.connect()
@@ -133,5 +142,6 @@ def build_mock_rig(config: RigConfig) -> Rig:
         home=world.home_pose,
         kind=config.rig,
         devices={"controller": controller, "worlds": mount},
+        board_centre_tool_mm=config.board.centre_tool_mm or _board_centre(mount),
         _stack=stack,
     )

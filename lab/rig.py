@@ -62,6 +62,7 @@ class Rig:
     home: Pose
     kind: str
     devices: dict[str, object] = field(default_factory=dict)
+    board_centre_tool_mm: tuple[float, float, float] | None = None
     _stack: ExitStack = field(default_factory=ExitStack, repr=False)
 
     @property
@@ -124,8 +125,9 @@ def _real_rig(config: RigConfig, confirm: Callable[[str], bool]) -> Rig:
     stack.callback(camera.close)
     home = Pose.from_position(config.home_mm, robot.current_pose().pose.quat_wxyz)
     return Rig(
-        config, robot, camera, stereo, OperatorMount(confirm), home, config.rig, _stack=stack
-    )
+        config, robot, camera, stereo, OperatorMount(confirm), home, config.rig,
+        board_centre_tool_mm=config.board.centre_tool_mm, _stack=stack,
+    )  # fmt: skip
 
 
 @contextmanager

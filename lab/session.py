@@ -12,8 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
+from lab.calibration.auto_stereo import calibrate_stereo_with_robot
 from lab.calibration.board import Board
 from lab.calibration.routine import run_camera_to_robot
+from lab.calibration.stereo import StereoCalibrationResult
 from lab.evaluation.batch import evaluate_runs
 from lab.evaluation.loader import find_run_dirs, load_run
 from lab.evaluation.metrics import RunResult
@@ -24,6 +26,8 @@ from lab.progress import Progress
 from lab.report.markdown import write_report
 from lab.rig import Rig
 from protocol.calibration import CameraToRobot
+from protocol.errors import ConfigError
+from protocol.io import atomic_write_text
 from protocol.poses import PoseSetSpec, make_pose_set
 
 log = logging.getLogger(__name__)
@@ -49,6 +53,33 @@ def calibrate_rig(
     )  # fmt: skip
     result.save(Path(out_dir))
     return result.affine
+
+
+def calibrate_stereo_rig(
+    rig: Rig,
+    out: Path,
+    views: int = 16,
+    settle_s: float = 0.3,
+    speed_mm_s: float = 20.0,
+    progress: Progress | None = None,
+) -> StereoCalibrationResult:
+    """Stereo calibration with the robot tilting the board around home; saves `out` + summary."""
+    if rig.board_centre_tool_mm is None:
+        raise ConfigError(
+            "board.centre_tool_mm: the robot-driven stereo calibration needs the board's centre "
+            "in the flange frame (mm, measured to a few mm) to tilt the board in view"
+        )
+    board = Board(rig.config.board.cols, rig.config.board.rows, rig.config.board.square_mm)
+    rig.mount.mount("checkerboard")
+    rig.robot.move_to(rig.home, speed_mm_s)
+    result = calibrate_stereo_with_robot(
+        rig.robot, rig.camera, board, rig.config.safety,
+        count=views, pivot_tool_mm=rig.board_centre_tool_mm, speed_mm_s=speed_mm_s,
+        settle_s=settle_s, progress=progress,
+    )  # fmt: skip
+    result.calibration.save(out)
+    atomic_write_text(out.with_name(f"{out.stem}_summary.md"), result.summary_markdown())
+    return result
 
 
 @dataclass(frozen=True)

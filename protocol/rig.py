@@ -155,6 +155,11 @@ class BoardConfig(StrictModel):
     cols: int = Field(default=5, ge=2)
     rows: int = Field(default=4, ge=2)
     square_mm: float = Field(default=2.0, gt=0)
+    centre_tool_mm: tuple[float, float, float] | None = Field(
+        default=None,
+        description="the board's centre in the flange (tool0) frame, roughly measured (mm); the "
+        "robot-driven stereo calibration tilts the board about it",
+    )
 
 
 class RigConfig(StrictModel):

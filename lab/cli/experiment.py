@@ -1,4 +1,5 @@
-"""`stereotap calibrate`, `run` and `demo`: the lab's main jobs on a rig from its config."""
+"""`stereotap calibrate`, `calibrate-stereo-robot`, `run` and `demo`: the lab's main jobs on a
+rig from its config."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from lab.demo import run_demo
 from lab.experiment import run_plan
 from lab.rig import open_rig
-from lab.session import calibrate_rig, evaluate_session
+from lab.session import calibrate_rig, calibrate_stereo_rig, evaluate_session
 from protocol.io import load_model
 from protocol.plan import ExperimentPlan
 from protocol.rig import RigConfig
@@ -63,6 +64,25 @@ def calibrate(
     print(f"saved {out / 'camera_to_robot.json'}")
 
 
+def calibrate_stereo_robot(
+    rig_path: Annotated[Path, typer.Option("--rig", help="rig config YAML")],
+    out: Annotated[Path, typer.Option("--out", help="calibration file (.yaml/.yml/.xml/.json)")],
+    views: Annotated[int, typer.Option("--views", min=4, help="board views to capture")] = 16,
+) -> None:
+    """Stereo calibration with the robot tilting the flange checkerboard in front of the scope."""
+    config = load_model(RigConfig, rig_path)
+    with open_rig(config, _confirm) as rig, _bars() as bars:
+        result = calibrate_stereo_rig(rig, out, views, progress=bars("stereo views"))
+    for view in result.views:
+        if not view.used:
+            print(f"rejected {view.name}: {view.reason}")
+    cal = result.calibration
+    print(
+        f"{result.n_used}/{len(result.views)} views, RMS {cal.rms_px:.4f} px, "
+        f"baseline {cal.baseline_mm:.4f} mm -> {out}"
+    )
+
+
 def run(
     rig_path: Annotated[Path, typer.Option("--rig", help="rig config YAML")],
     plan_path: Annotated[Path, typer.Option("--plan", help="experiment plan YAML")],
@@ -102,7 +122,8 @@ def demo(
 
 
 def register(app: typer.Typer) -> None:
-    """Add the calibrate, run and demo commands."""
+    """Add the calibrate, calibrate-stereo-robot, run and demo commands."""
     app.command("calibrate")(calibrate)
+    app.command("calibrate-stereo-robot")(calibrate_stereo_robot)
     app.command("run")(run)
     app.command("demo")(demo)

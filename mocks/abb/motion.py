@@ -157,7 +157,7 @@ class MotionSystem:
         dist = float(np.linalg.norm(T_target[:3, 3] - start_T[:3, 3]))
         angle = float(np.linalg.norm(matrix_to_rotvec(T_target[:3, :3] @ start_T[:3, :3].T)))
         duration = max(dist / v_tcp_mm_s, np.rad2deg(angle) / v_ori_deg_s, self.period_s)
-        kin.inverse(T_target, self.joints_rad)  # unreachable targets fail before moving
+        _check_linear_path(start_T, T_target, self.joints_rad)  # fail before moving
         self._execute("linear", duration, start_T, T_target, self.joints_rad, self.joints_rad)
 
     def move_abs_joint(self, q_target_rad: np.ndarray, v_tcp_mm_s: float) -> None:
@@ -235,14 +235,35 @@ class MotionSystem:
             if plan.kind == "joint":
                 self._q = plan.start_q + u * (plan.end_q - plan.start_q)
             else:
-                T = np.eye(4)
-                T[:3, 3] = plan.start_tf[:3, 3] + u * (plan.end_tf[:3, 3] - plan.start_tf[:3, 3])
-                rel = matrix_to_rotvec(plan.end_tf[:3, :3] @ plan.start_tf[:3, :3].T)
-                T[:3, :3] = rotvec_to_matrix(u * rel) @ plan.start_tf[:3, :3]
-                self._q = kin.inverse(T, self._q)
+                self._q = kin.inverse(_linear_at(plan.start_tf, plan.end_tf, u), self._q)
         except kin.IkError as err:
             plan.error = str(err)
             u = 1.0
         if u >= 1.0:
             self._plan = None
             plan.done.set()
+
+
+def _linear_at(T0: np.ndarray, T1: np.ndarray, u: float) -> np.ndarray:
+    """The MoveL path at fraction `u`: straight line, constant-rate rotation about one axis."""
+    T = np.eye(4)
+    T[:3, 3] = T0[:3, 3] + u * (T1[:3, 3] - T0[:3, 3])
+    rel = matrix_to_rotvec(T1[:3, :3] @ T0[:3, :3].T)
+    T[:3, :3] = rotvec_to_matrix(u * rel) @ T0[:3, :3]
+    return T
+
+
+def _check_linear_path(
+    T0: np.ndarray, T1: np.ndarray, q0: np.ndarray, step_mm: float = 5.0, step_rad: float = 0.05
+) -> None:
+    """Follow the MoveL path in small steps, as the servo will: IkError if any part is out of reach.
+
+    Solving only the end pose from the start joints can land on another wrist branch when the
+    reorientation is large, and would refuse moves the robot makes without trouble.
+    """
+    dist = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
+    angle = float(np.linalg.norm(matrix_to_rotvec(T1[:3, :3] @ T0[:3, :3].T)))
+    n = max(1, int(np.ceil(max(dist / step_mm, angle / step_rad))))
+    q = q0
+    for k in range(1, n + 1):
+        q = kin.inverse(_linear_at(T0, T1, k / n), q)
