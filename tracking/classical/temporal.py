@@ -97,7 +97,7 @@ class LKTracker:
     min_anchor_score: float = 0.5
     group_search_px: int = 48
     group_max_search_px: int = 160
-    group_min_score: float = 0.7
+    group_min_score: float = 0.55
     group_tolerance_px: float = 6.0
     latency_frames: int = 0
     _patches: np.ndarray | None = field(default=None, repr=False)
@@ -154,7 +154,7 @@ class LKTracker:
         if self.anchor:
             new, anchored, looked = self._anchor(grey, new, consistent)
             score = np.where(anchored & seeded, 0.5, score)
-            ok = anchored | (consistent & ~looked)
+            ok = anchored | (consistent & (~looked | np.any(anchored)))
         else:
             ok = consistent
         h, w = grey.shape[:2]
