@@ -63,9 +63,11 @@ class WorldMount:
         self.current = phantom
         self.world()
 
-    def render(self, pose_at: Callable[[float], Pose], t_s: float) -> tuple[np.ndarray, np.ndarray]:
+    def render(
+        self, pose_at: Callable[[float], Pose], t_s: float, t_right_s: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Render the mounted phantom (the mock cameras' renderer)."""
-        return self.world().render(pose_at, t_s)
+        return self.world().render(pose_at, t_s, t_right_s)
 
 
 def _mock_robot(config: RigConfig, stack: ExitStack) -> tuple[Robot, object]:

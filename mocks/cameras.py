@@ -37,7 +37,7 @@ class StereoRenderer(Protocol):
     """The simulated world's renderer: raw BGR left/right images for the pose at time `t_s`."""
 
     def render(
-        self, pose_at: Callable[[float], Pose], t_s: float
+        self, pose_at: Callable[[float], Pose], t_s: float, t_right_s: float | None = None
     ) -> tuple[np.ndarray, np.ndarray]: ...
 
 
@@ -89,11 +89,7 @@ class MockStereoCamera:
         pose_at = self._pose_source.actual_pose_at
         if not self.simulated:  # the scene is only known once it has happened
             time.sleep(max(max(t_left, t_right) - time.monotonic(), 0.0))
-        if t_left == t_right:
-            left, right = self._renderer.render(pose_at, t_left)
-        else:
-            left, _ = self._renderer.render(pose_at, t_left)
-            _, right = self._renderer.render(pose_at, t_right)
+        left, right = self._renderer.render(pose_at, t_left, t_right)
         seq = self._tick
         self._tick += 1
         out = []

@@ -136,29 +136,40 @@ class StereoWorld:
         """A pair at a still pose (no motion, so no blur)."""
         return self.render(lambda _t: pose, 0.0)
 
-    def render(self, pose_at: Callable[[float], Pose], t_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """Left and right raw BGR uint8 images of an exposure centred on `t_s`.
+    def render(
+        self, pose_at: Callable[[float], Pose], t_s: float, t_right_s: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Left and right raw BGR uint8 images of exposures centred on `t_s` (and `t_right_s`
+        for the right eye when the eyes are not exposed together).
 
         `pose_at` gives the flange pose (robot base frame) at a host time; with blur on, the frame
         integrates the motion it describes over the exposure. Poses are read here, in the caller's
         thread; the right eye renders on a worker thread (OpenCV and numpy release the GIL).
         """
+        t_right_s = t_s if t_right_s is None else t_right_s
+        left_view = self._exposure(pose_at, t_s)
+        right_view = left_view if t_right_s == t_s else self._exposure(pose_at, t_right_s)
+        right = _eye_pool().submit(self._render_eye, t_right_s, 1, *right_view)
+        left = self._render_eye(t_s, 0, *left_view)
+        return left, right.result()
+
+    def _exposure(
+        self, pose_at: Callable[[float], Pose], t_s: float
+    ) -> tuple[np.ndarray, _Exposure | None]:
+        """The phantom's pose mid-exposure and, with blur on, the poses the blur integrates."""
         exp = self.config.exposure_s
         t0 = t_s - exp / 2
         T_mid = self.T_cam_phantom(pose_at(t_s))
-        motion = None
-        if self.config.blur and exp > 0:
-            # every instant an eye may start its blur at, so the workers need not call pose_at
-            T_firsts = tuple(
-                self.T_cam_phantom(pose_at(t0 + exp * first_instant(p)))
-                for p in range(MAX_PASSES + 1)
-            )
-            motion = _Exposure(
-                self.T_cam_phantom(pose_at(t0)), self.T_cam_phantom(pose_at(t0 + exp)), T_firsts
-            )
-        right = _eye_pool().submit(self._render_eye, t_s, 1, T_mid, motion)
-        left = self._render_eye(t_s, 0, T_mid, motion)
-        return left, right.result()
+        if not (self.config.blur and exp > 0):
+            return T_mid, None
+        # every instant an eye may start its blur at, so the workers need not call pose_at
+        T_firsts = tuple(
+            self.T_cam_phantom(pose_at(t0 + exp * first_instant(p))) for p in range(MAX_PASSES + 1)
+        )
+        motion = _Exposure(
+            self.T_cam_phantom(pose_at(t0)), self.T_cam_phantom(pose_at(t0 + exp)), T_firsts
+        )
+        return T_mid, motion
 
     def _render_eye(
         self, t_s: float, side: int, T_mid: np.ndarray, motion: _Exposure | None

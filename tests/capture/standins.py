@@ -38,6 +38,7 @@ class BlobRenderer:
         self.background = cv2.GaussianBlur(noise, (9, 9), 0)
         self.radius_px = radius_px
         self.calls = 0
+        self.requests: list[tuple[float, float]] = []  # (left, right) exposure times asked for
 
     def project(self, position_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         p = np.asarray(position_mm) - CENTRE_MM
@@ -55,9 +56,13 @@ class BlobRenderer:
         cv2.circle(image, centre, r, (255, 255, 255), -1, cv2.LINE_AA, shift)
         return image
 
-    def render(self, pose_at: Callable[[float], Pose], t_s: float) -> tuple[np.ndarray, np.ndarray]:
+    def render(
+        self, pose_at: Callable[[float], Pose], t_s: float, t_right_s: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         self.calls += 1
-        left, right = self.project(pose_at(t_s).position)
+        self.requests.append((t_s, t_s if t_right_s is None else t_right_s))
+        left, _ = self.project(pose_at(t_s).position)
+        _, right = self.project(pose_at(t_s if t_right_s is None else t_right_s).position)
         return self._draw(left), self._draw(right)
 
 

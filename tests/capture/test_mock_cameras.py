@@ -58,8 +58,11 @@ def test_skew_and_jitter_show_in_statistics(xyz_trajectory):
     stats = cam.stats()
     assert stats.skew_mean_s == pytest.approx(0.008, abs=0.001)
     assert 0.0005 < stats.skew_std_s < 0.003
-    assert renderer.calls == 2 * 60  # each eye rendered at its own exposure time
-    assert all(abs(f.meta.skew_s - 0.008) < 0.0045 for f in frames)
+    assert renderer.calls == 60  # one render call per pair ...
+    asked_skew_s = [t_right - t_left for t_left, t_right in renderer.requests]
+    stamped_skew_s = [f.meta.skew_s for f in frames]
+    assert asked_skew_s == pytest.approx(stamped_skew_s, abs=1e-9)  # ... each eye at its own time
+    assert all(abs(s - 0.008) < 0.0045 for s in stamped_skew_s)
 
 
 def test_silent_camera_times_out(xyz_trajectory):

@@ -122,11 +122,13 @@ class LedRenderer:
     def __init__(self, box: MockSyncBox) -> None:
         self.box = box
 
-    def render(self, pose_at, t_s):
-        value = 230 if self.box.led_state_at(t_s) else 20
-        image = np.full((48, 64, 3), 60, np.uint8)
-        image[:8, :8] = value
-        return image, image.copy()
+    def render(self, pose_at, t_s, t_right_s=None):
+        def eye(t: float) -> np.ndarray:
+            image = np.full((48, 64, 3), 60, np.uint8)
+            image[:8, :8] = 230 if self.box.led_state_at(t) else 20
+            return image
+
+        return eye(t_s), eye(t_s if t_right_s is None else t_right_s)
 
 
 class Still:

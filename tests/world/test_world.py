@@ -133,6 +133,19 @@ def test_same_seed_and_poses_give_identical_images() -> None:
     assert np.mean(np.abs(other.astype(int) - a.render(pose_at, 0.2)[0].astype(int))) > 5
 
 
+def test_eyes_exposed_at_different_times_render_each_at_its_own_time() -> None:
+    world = StereoWorld(WorldConfig(phantom="tissue", seed=5, blur=True))
+    p0 = world.home_pose.position
+
+    def pose_at(t: float) -> Pose:
+        return world.home_pose.with_position(p0 + np.array([60.0 * t, 0.0, 0.0]))
+
+    left, right = world.render(pose_at, 0.2, 0.23)  # the right eye 30 ms late
+    assert np.array_equal(left, world.render(pose_at, 0.2)[0])
+    assert np.array_equal(right, world.render(pose_at, 0.23)[1])
+    assert not np.array_equal(right, world.render(pose_at, 0.2)[1])
+
+
 def test_blur_smears_along_the_projected_motion() -> None:
     world = StereoWorld(
         WorldConfig(
