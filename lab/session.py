@@ -10,18 +10,15 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from lab.calibration.auto_stereo import calibrate_stereo_with_robot
 from lab.calibration.board import Board
 from lab.calibration.routine import run_camera_to_robot
 from lab.calibration.stereo import StereoCalibrationResult
 from lab.evaluation.batch import evaluate_runs
+from lab.evaluation.latency import session_latency_s
 from lab.evaluation.loader import find_run_dirs, load_run
 from lab.evaluation.metrics import RunResult
 from lab.evaluation.results import write_results_csv
-from lab.evaluation.run import RunData
-from lab.latency import motion_latency
 from lab.progress import Progress
 from lab.report.markdown import write_report
 from lab.rig import Rig
@@ -91,21 +88,6 @@ class Evaluation:
     latency_s: float
     latency_per_run_s: dict[str, float]
     report: Path
-
-
-def session_latency_s(runs: list[RunData]) -> tuple[float, dict[str, float]]:
-    """Video-to-robot latency: the median over runs of the motion cross-correlation estimate."""
-    per_run: dict[str, float] = {}
-    for run in runs:
-        ok = run.track_valid
-        if ok.sum() < 20 or not run.meta.complete:
-            continue
-        est = motion_latency(
-            run.track_t_s[ok], run.track_position_cam_mm[ok], run.truth_t_s, run.truth_position_mm
-        )
-        per_run[run.meta.run_id] = est.lag_s
-    lat = float(np.median(list(per_run.values()))) if per_run else 0.0
-    return lat, per_run
 
 
 def evaluate_session(

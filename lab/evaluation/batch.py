@@ -6,8 +6,9 @@ import logging
 from collections.abc import Sequence
 from pathlib import Path
 
+from lab.evaluation.latency import session_latency_s
 from lab.evaluation.loader import find_run_dirs, load_run
-from lab.evaluation.metrics import RunResult, estimate_latency_s, evaluate_run
+from lab.evaluation.metrics import RunResult, evaluate_run
 from lab.evaluation.run import RunData
 from protocol.calibration import CameraToRobot
 from protocol.errors import ConfigError
@@ -23,16 +24,19 @@ def evaluate_runs(
 ) -> tuple[list[RunResult], list[str]]:
     """Results for the complete runs (all with `include_incomplete`) and the ids skipped.
 
-    `video_latency_s=None` estimates each run's latency by minimising its error (reported in
-    the results' `video_latency_s` column); a number applies that offset to every run.
+    `video_latency_s=None` estimates the session's latency from the motion (`session_latency_s`,
+    as `stereotap run` does); a number applies that offset. Either way every run gets the same
+    offset, reported in the results' `video_latency_s` column.
     """
+    if video_latency_s is None:
+        video_latency_s, per_run = session_latency_s(list(runs))
+        log.info("latency %.1f ms (median of %d runs)", video_latency_s * 1e3, len(per_run))
     results, skipped = [], []
     for run in runs:
         if not run.meta.complete and not include_incomplete:
             skipped.append(f"{run.meta.run_id} (incomplete)")
             continue
-        lat = estimate_latency_s(run, cam_to_robot) if video_latency_s is None else video_latency_s
-        metrics, paths = evaluate_run(run, cam_to_robot, lat)
+        metrics, paths = evaluate_run(run, cam_to_robot, video_latency_s)
         results.append(RunResult(run.meta, metrics, paths))
     if skipped:
         log.warning("skipped %d incomplete runs: %s", len(skipped), ", ".join(skipped))

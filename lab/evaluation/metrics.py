@@ -79,21 +79,6 @@ def evaluate_run(
     return compute_metrics(paths, run.meta.axes, video_latency_s), paths
 
 
-def estimate_latency_s(
-    run: RunData,
-    cam_to_robot: CameraToRobot,
-    search_s: tuple[float, float] = (-0.2, 0.2),
-    step_s: float = 0.002,
-) -> float:
-    """The video-to-robot latency that minimises the mean error (grid search), for reporting."""
-    candidates = np.arange(search_s[0], search_s[1] + step_s / 2, step_s)
-    scores = []
-    for lat in candidates:
-        e = errors_mm(align(run, cam_to_robot, float(lat)), run.meta.axes)
-        scores.append(e.mean() if e.size else np.inf)
-    return float(candidates[int(np.argmin(scores))])
-
-
 @dataclass(frozen=True)
 class RunResult:
     """A run's metadata, metrics and aligned paths (kept for the path figures)."""

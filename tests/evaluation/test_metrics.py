@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from lab.evaluation.batch import evaluate_runs
-from lab.evaluation.metrics import estimate_latency_s, evaluate_run
+from lab.evaluation.latency import session_latency_s
+from lab.evaluation.metrics import evaluate_run
 from lab.evaluation.run import RunData, RunMeta
 from protocol.calibration import CameraToRobot
 from protocol.pose import rotvec_to_matrix
@@ -22,7 +23,11 @@ def _path(t: np.ndarray) -> np.ndarray:
 
 
 def _run(
-    stage: str = "xyz", delay_s: float = 0.0, offset_robot_mm=(0, 0, 0), complete=True
+    stage: str = "xyz",
+    delay_s: float = 0.0,
+    offset_robot_mm=(0, 0, 0),
+    complete=True,
+    run_id: str = "r",
 ) -> RunData:
     t_truth = np.arange(0, 10, 1 / 250)
     t_track = np.arange(0.5, 9.5, 1 / 30)
@@ -30,7 +35,7 @@ def _run(
     seen = _path(t_track - delay_s)  # the scene each frame shows
     seen[1:] += np.asarray(offset_robot_mm, float)  # an error that starts after the first frame
     cam = (seen - CAL.matrix[:, 3]) @ R  # robot -> camera frame (R orthonormal)
-    meta = RunMeta("r", "tissue", stage, 30.0, "r0", 9, "classical", complete=complete)  # type: ignore[arg-type]
+    meta = RunMeta(run_id, "tissue", stage, 30.0, "r0", 9, "classical", complete=complete)  # type: ignore[arg-type]
     return RunData(meta, t_track, cam, np.ones(len(t_track), bool), t_truth, robot_pos)
 
 
@@ -63,7 +68,12 @@ def test_known_delay_is_compensated_and_estimated() -> None:
     raw, _ = evaluate_run(run, CAL)
     fixed, _ = evaluate_run(run, CAL, video_latency_s=0.1)
     assert raw.mean_error_mm > 1.0 and fixed.mean_error_mm < 1e-2
-    assert estimate_latency_s(run, CAL) == pytest.approx(0.1, abs=0.003)
+    later = _run(delay_s=0.104, run_id="r2")
+    latency, per_run = session_latency_s([run, later, _run(complete=False, run_id="r3")])
+    assert per_run == pytest.approx({"r": 0.1, "r2": 0.104}, abs=0.003)  # complete runs only
+    assert latency == pytest.approx(0.102, abs=0.003)  # their median
+    results, _ = evaluate_runs([run], CAL, video_latency_s=None)
+    assert results[0].metrics.mean_error_mm < 0.05
 
 
 def test_invalid_and_out_of_span_frames_are_dropped() -> None:
