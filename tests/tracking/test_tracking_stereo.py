@@ -173,8 +173,10 @@ def test_motorcycle_segments_mode_beats_the_aggregate_mode(
 @pytest.mark.xfail(
     strict=True,
     reason="the issue asks 93 % within 1 px over all the points; the segments mode reaches "
-    "90-91 % (seeds 0-3): about half the points hidden in the right view (9 % of the sample) "
-    "still miss, mostly next to thin or fattened foreground edges, and 4 % of the visible ones",
+    "90.4 % (89.8-91.3 % on seeds 0-3). Seed 0's 144 misses: 85 of the 138 points hidden in "
+    "the right view (38 % right: behind thin parts, in strips the foreground fattens into, and "
+    "background extrapolated 1-2 px off), 56 visible points, nearly all within 3 px of a depth "
+    "edge (visible points farther from edges: 99 %), 3 of the 46 whose match is off the image",
 )
 def test_motorcycle_sparse_matcher_meets_the_requirement(segment_figures) -> None:
     assert segment_figures[0]["answers"] == 1.0

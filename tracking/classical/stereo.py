@@ -64,7 +64,8 @@ class EpipolarMatcher:
     plane of their colour segment (`segment_scale`, `segment_min_size`; see
     `tracking.classical.segments`), else the background disparity on their row. Every point
     gets an answer (inside its range); `valid` is the left-right check, texture and score.
-    Needs a finite `max_disparity_px` and scikit-image.
+    Motorcycle, textured half, 1500 points: 90 % within 1 px (aggregate mode: 88 %), about
+    4 s on 2 cores. Needs a finite `max_disparity_px` and scikit-image.
     """
 
     patch_radius: int = 12
