@@ -164,7 +164,7 @@ def stereo_match(
         pts = read_points_csv(points)
         left_img, right_img = read_image(left), read_image(right)
         result = make_stereo_matcher(backend, **options).match(left_img, right_img, pts)
-    except _ERRORS as err:
+    except (*_ERRORS, ImportError) as err:  # ImportError: --segments without scikit-image
         _fail(err)
         return
     rows: list[list[object]] = []
