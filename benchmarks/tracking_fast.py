@@ -7,9 +7,10 @@ seed: the paper's mean 3D error (robot frame, moved axes), the frames where the 
 lost points, where it lost all of them, how many points it re-found, and the fewest inliers.
 
     .venv/bin/python benchmarks/tracking_fast.py [--seeds 1-8] [--control-seeds 1-3]
-        [--phantoms tissue,print3d] [--stages xy,xyz] [--no-mask] [--cache DIR]
+        [--phantoms tissue,print3d] [--stages xy,xyz] [--no-mask] [--stride N] [--cache DIR]
 
-`--cache DIR` keeps the rendered frames (grey, about 0.5 GB per sequence) so that a rerun only
+`--stride N` feeds only every N-th frame, as a live loop slower than the camera does (the image
+then moves N times as far between the frames the tracker sees). `--cache DIR` keeps the rendered frames (grey, about 0.5 GB per sequence) so that a rerun only
 tracks; the first run renders (about 10 s per sequence).
 """
 
@@ -138,13 +139,15 @@ def paper_error_mm(
     return float(np.nanmean(np.linalg.norm(d[:, list(axes)], axis=1)))
 
 
-def track(scene: Scene, window_px: tuple[int, int] | None) -> dict[str, float]:
-    """Track a scene once; the error, loss counts and the tracker's time per pair."""
+def track(scene: Scene, window_px: tuple[int, int] | None, stride: int = 1) -> dict[str, float]:
+    """Track every `stride`-th frame of a scene once; the error, loss counts and the tracker's
+    time per pair."""
     counter = CountingTracker(LKTracker())
     tracker = Tracker3D(StereoGeometry(scene.world.calibration), counter, EpipolarMatcher())
+    fed = list(range(0, len(scene.lefts), stride))
     t0 = time.perf_counter()
     samples = [tracker.initialize(scene.frame(0, window_px))]
-    for i in range(1, len(scene.lefts)):
+    for i in fed[1:]:
         samples.extend(tracker.update(scene.frame(i, window_px)))
     samples.extend(tracker.flush())
     elapsed = time.perf_counter() - t0
@@ -152,7 +155,7 @@ def track(scene: Scene, window_px: tuple[int, int] | None) -> dict[str, float]:
     valid = np.all(np.isfinite(tracked), axis=1)
     err = paper_error_mm(
         np.where(valid[:, None], tracked, np.nan),
-        scene.truth_cam_mm,
+        scene.truth_cam_mm[fed],
         scene.world.truth.T_robot_cam,
         scene.axes,
     )
@@ -184,10 +187,16 @@ def main() -> None:
     ap.add_argument("--phantoms", default="tissue,print3d")
     ap.add_argument("--stages", default="xy,xyz")
     ap.add_argument("--no-mask", action="store_true", help="track without the virtual mask")
+    ap.add_argument(
+        "--stride", type=int, default=1, help="feed every n-th frame (a reader losing frames)"
+    )
     ap.add_argument("--cache", type=Path, default=None, help="folder to keep rendered frames in")
     args = ap.parse_args()
     window = None if args.no_mask else VirtualMask().window_px
-    print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; mask {window}")
+    print(
+        f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; mask {window}, "
+        f"every {args.stride} frame(s)"
+    )
     runs = [(args.speed, s) for s in _seeds(args.seeds)]
     runs += [(args.control_speed, s) for s in _seeds(args.control_seeds)]
     summary: dict[tuple[str, str, float], list[float]] = {}
@@ -195,7 +204,7 @@ def main() -> None:
         for stage in args.stages.split(","):
             for speed, seed in runs:
                 scene = render_scene(phantom, stage, speed, seed, args.cache)
-                r = track(scene, window)
+                r = track(scene, window, args.stride)
                 summary.setdefault((phantom, stage, speed), []).append(r["error_mm"])
                 print(
                     f"{phantom:8s} {stage:3s} {speed:4.0f} mm/s seed {seed}: "

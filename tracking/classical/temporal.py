@@ -96,7 +96,7 @@ class LKTracker:
     anchor_patch_px: int = 48
     min_anchor_score: float = 0.5
     group_search_px: int = 48
-    group_max_search_px: int = 160
+    group_max_search_px: int = 256
     group_min_score: float = 0.55
     group_tolerance_px: float = 6.0
     latency_frames: int = 0
