@@ -1,5 +1,6 @@
 """The LK tracker on textures with known motion: sub-pixel accuracy, no drift thanks to the
-first-frame anchor, brightness changes, points leaving the image, bad input."""
+first-frame anchor, brightness changes, points leaving the image, sharp turns of fast motion,
+a hidden group found again, bad input."""
 
 from __future__ import annotations
 
@@ -83,6 +84,41 @@ def test_points_leaving_the_image_turn_invisible_and_stay_inside() -> None:
     assert res.visible.tolist() == [False, True]
     assert np.all(res.points_xy[:, 0] <= 419)
     assert abs(res.points_xy[1, 0] - 190.0) < 0.2
+
+
+GRID = np.array([[x, y] for y in (300.0, 350.0, 400.0) for x in (400.0, 450.0, 500.0)])
+
+
+def test_a_sharp_turn_at_45_px_a_frame_keeps_every_point() -> None:
+    """Right, then down, then left at 45 px a frame: the velocity prediction overshoots each
+    corner by 64 px, which per-point LK and re-anchoring did not recover from (73-267 px off)."""
+    base = texture((700, 900), seed=8)
+    rng = np.random.default_rng(2)
+    steps = [(45, 0)] * 5 + [(0, 45)] * 4 + [(-45, 0)] * 3
+    shifts = np.cumsum([(0, 0), *steps], axis=0)
+    tracker = LKTracker()
+    tracker.initialize(_noisy(base, rng), GRID)
+    for dx, dy in shifts[1:]:
+        (res,) = tracker.update(_noisy(shifted(base, dx, dy), rng))
+        assert res.visible.all()
+        assert np.abs(res.points_xy - (GRID + np.array([dx, dy]))).max() < 0.25
+
+
+def test_a_hidden_group_turns_invisible_and_is_found_again() -> None:
+    base = texture((700, 900), seed=9)
+    rng = np.random.default_rng(3)
+    tracker = LKTracker()
+    tracker.initialize(_noisy(base, rng), GRID)
+    for dx, dy, hidden in [(30, 0, 0), (60, 0, 0), (90, 0, 1), (120, 0, 1), (150, 0, 1)]:
+        image = _noisy(shifted(base, dx, dy), rng)
+        if hidden:
+            image[:] = 0
+        (res,) = tracker.update(image)
+        assert res.visible.all() != hidden
+    for dx, dy in [(170, 10), (190, 20)]:  # back, off the coasting guess
+        (res,) = tracker.update(_noisy(shifted(base, dx, dy), rng))
+        assert res.visible.all()
+        assert np.abs(res.points_xy - (GRID + np.array([dx, dy]))).max() < 0.25
 
 
 def test_bad_input_is_a_clear_error() -> None:

@@ -53,10 +53,9 @@ class _Group:
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))
     misses: int = 0
 
-    def predict(self, centre: np.ndarray | None = None, scale: float | None = None) -> np.ndarray:
-        """Point positions the group model puts at `centre` and `scale` (default: current)."""
-        c = self.centre if centre is None else centre
-        return c + (self.scale if scale is None else scale) * self.offsets0
+    def predict(self, centre: np.ndarray | None = None) -> np.ndarray:
+        """Point positions the group model puts at `centre` (default: the current one)."""
+        return (self.centre if centre is None else centre) + self.scale * self.offsets0
 
     def fit(self, pts: np.ndarray, use: np.ndarray) -> tuple[np.ndarray, float]:
         """Centre and scale putting the model on `pts[use]` (least squares, no rotation); the
@@ -82,9 +81,12 @@ class LKTracker:
     (tens of pixels a frame) that a per-point prediction overshoots. LK then starts each point
     from its own position moved by the group's step. Points failing the forward-backward check
     (> `fb_threshold_px`) or straying more than `group_tolerance_px` from the group model are
-    re-seeded where the model puts them and reported invisible unless their first-frame patch
-    is found there. With `anchor`, each point is re-found each frame by its first-frame patch
-    (ZNCC) near the estimate, so the track is tied to the first frame and does not drift.
+    re-seeded where the model puts them. With `anchor`, each point is re-found by its
+    first-frame patch (ZNCC) near its estimate, so the track is tied to the first frame and does
+    not drift; a point is visible where its patch is found, or where LK holds it with the group
+    while some point's patch is found. Where none is (hidden, or a wrong place on repeated
+    texture), the group coasts on its damped velocity and the search widens to
+    `group_max_search_px` until its patches are found again.
     """
 
     win_size: int = 21
