@@ -12,7 +12,8 @@ from tracking.classical.patches import parabola_peak, to_grey
 from tracking.interfaces import TrackResult, check_points
 
 _LK_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
-_GROUP_HALF_MAX_PX = 64  # the group template covers at most 128 x 128 px around its centre
+_GROUP_HALF_MIN_PX = 48  # the group template covers at least 96 x 96 px around its centre
+_GROUP_HALF_MAX_PX = 64  # and at most 128 x 128 px
 _SCALE_GAIN = 0.5  # share of the fitted scale change taken each frame
 _SCALE_STEP = 0.02  # largest scale change a frame
 _SCALE_RANGE = (0.6, 1.6)  # the group's image scale relative to the first frame
@@ -117,7 +118,7 @@ class LKTracker:
             [cv2.getRectSubPix(grey, (s, s), (float(x), float(y))) for x, y in pts]
         )
         centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
-        half = int(np.clip(np.abs(pts - centre).max() + 16, 24, _GROUP_HALF_MAX_PX))
+        half = int(np.clip(np.abs(pts - centre).max() + 16, _GROUP_HALF_MIN_PX, _GROUP_HALF_MAX_PX))
         size = 4 * (half // 2)
         crop = cv2.getRectSubPix(grey, (size, size), (float(centre[0]), float(centre[1])))
         self._group = _Group(cv2.pyrDown(crop), pts - centre, centre.copy())
