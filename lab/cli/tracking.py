@@ -147,8 +147,19 @@ def stereo_match(
         float | None,
         typer.Option("--max-disparity", help="classical only: largest disparity searched (px)"),
     ] = None,
+    method: Annotated[
+        str,
+        typer.Option(
+            "--method",
+            help="with --segments: the dense core, sgm (semi-global matching), filter "
+            "(guided-filter cost-volume filtering) or both (sgm, then filter where sgm fails "
+            "its left-right check)",
+        ),
+    ] = "sgm",
 ) -> None:
     """Find left-image points in the right image of a rectified pair."""
+    if method != "sgm" and not segments:
+        _fail(ValueError("--method applies with --segments only"))
     if (aggregate or segments or max_disparity is not None) and backend != "classical":
         _fail(
             ValueError(
@@ -158,6 +169,7 @@ def stereo_match(
     options: dict[str, object] = {"aggregate": True, "fill_occlusions": True} if aggregate else {}
     if segments:
         options = {"segments": True, "patch_radius": 3, "refine_lk": False, "lr_tolerance_px": 0.5}
+        options["method"] = method
     if max_disparity is not None:
         options["max_disparity_px"] = max_disparity
     try:

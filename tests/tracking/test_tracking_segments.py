@@ -52,7 +52,8 @@ def test_segment_fill_extrapolates_the_plane_and_falls_back_to_the_row() -> None
     assert out[1] == pytest.approx(10.0 + 0.2 * 19)  # the nearest consistent pixel on the row
 
 
-def test_segments_mode_answers_hidden_points_with_the_background() -> None:
+@pytest.mark.parametrize("method", ["sgm", "filter", "both"])
+def test_segments_mode_answers_hidden_points_with_the_background(method: str) -> None:
     pytest.importorskip("skimage.segmentation")
     rng = np.random.default_rng(5)  # a brighter square in front: its edge is a colour edge
     back = cv2.GaussianBlur((rng.random((120, 400)) * 110).astype(np.uint8), (0, 0), 1.0)
@@ -62,7 +63,9 @@ def test_segments_mode_answers_hidden_points_with_the_background() -> None:
     right = shifted(back, -20.0, 0.0)
     right[:, 110:210] = front  # the nearer square moves 40 px and hides left columns 130..150
     pts = np.array([[140.0, 60.0], [100.0, 60.0], [200.0, 60.0], [10.0, 60.0]])
-    m = EpipolarMatcher(patch_radius=3, max_disparity_px=60, lr_tolerance_px=0.5, segments=True)
+    m = EpipolarMatcher(
+        patch_radius=3, max_disparity_px=60, lr_tolerance_px=0.5, segments=True, method=method
+    )
     res = m.match(left, right, pts)
     assert res.valid.tolist() == [False, True, True, False]  # hidden; x=10: match off the image
     d = pts[:, 0] - res.points_right_xy[:, 0]
@@ -89,3 +92,24 @@ def test_stereo_match_cli_segments_mode(tmp_path: Path) -> None:
     assert [abs(float(r["x"]) - float(r["x_right"]) - 17.0) < 0.3 for r in rows] == [True] * 2
     res = CliRunner().invoke(app, [*args, "--segments"])
     assert res.exit_code == 2 and "finite max_disparity_px" in res.output
+    res = CliRunner().invoke(app, [*args, "--segments", "--max-disparity", "40", "--method", "x"])
+    assert res.exit_code == 2 and "method must be one of" in res.output
+    res = CliRunner().invoke(app, [*args, "--method", "filter"])
+    assert res.exit_code == 2 and "with --segments only" in res.output
+
+
+def test_stereo_match_cli_filter_method(tmp_path: Path) -> None:
+    pytest.importorskip("skimage.segmentation")
+    left = cv2.cvtColor(texture((120, 240), seed=14), cv2.COLOR_GRAY2BGR)
+    cv2.imwrite(str(tmp_path / "l.png"), left)
+    cv2.imwrite(str(tmp_path / "r.png"), shifted(left, -23.0, 0.0))
+    (tmp_path / "in.csv").write_text("x,y\n120,50\n200,80\n")
+    args = ["stereo-match", str(tmp_path / "l.png"), str(tmp_path / "r.png")]
+    args += ["--points", str(tmp_path / "in.csv"), "--out", str(tmp_path / "out.csv")]
+    res = CliRunner().invoke(
+        app, [*args, "--segments", "--max-disparity", "40", "--method", "filter"]
+    )
+    assert res.exit_code == 0, res.output
+    with (tmp_path / "out.csv").open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [abs(float(r["x"]) - float(r["x_right"]) - 23.0) < 0.3 for r in rows] == [True] * 2

@@ -11,6 +11,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from tracking.classical.costfilter import filtered_disparities
 from tracking.classical.dense import dense_disparities, left_right_consistent
 from tracking.classical.patches import parabola_offsets, to_grey
 from tracking.classical.segments import colour_segments, segment_fill
@@ -20,6 +21,8 @@ from tracking.interfaces import StereoResult, check_pair, check_points
 
 COST_CELLS_PER_BATCH = 1 << 22  # ray cost cells per batch of points (float32, plus temporaries)
 WindowMode = Literal["centred", "fallback", "best"]
+DenseMethod = Literal["sgm", "filter", "both"]
+DENSE_CORES = {"sgm": ("sgm",), "filter": ("filter",), "both": ("sgm", "filter")}
 SEGMENT_CONTEXT_ROWS = 48  # rows of dense context above and below the points (segments mode)
 DENSE_P1, DENSE_P2 = 1.0, 10.0  # SGM penalties on the AD-census scale (0..2) of segments mode
 
@@ -66,6 +69,11 @@ class EpipolarMatcher:
     gets an answer (inside its range); `valid` is the left-right check, texture and score.
     Motorcycle, textured half, 1500 points: 90 % within 1 px (aggregate mode: 88 %), about
     4 s on 2 cores. Needs a finite `max_disparity_px` and scikit-image.
+    `method` picks the dense core: "sgm" the one above; "filter" cost-volume filtering
+    (`tracking.classical.costfilter`, Hosni et al.: guided-filtered colour and gradient costs),
+    89 % on the motorcycle, about 5 s; "both" SGM, with the filter's answer where SGM fails the
+    left-right check and the filter passes it (90.5 %, no better than "sgm" beyond the spread
+    of the samples, about 9 s).
     """
 
     patch_radius: int = 12
@@ -91,6 +99,7 @@ class EpipolarMatcher:
     segment_min_size: int = 30
     plane_tolerance_px: float = 1.0
     plane_min_support: float = 0.1
+    method: DenseMethod = "sgm"
 
     def match(self, left: np.ndarray, right: np.ndarray, points_xy: np.ndarray) -> StereoResult:
         """Match `points_xy` (left rectified pixels) into the right image."""
@@ -155,6 +164,8 @@ class EpipolarMatcher:
         left8, right8, left32, right32 = images
         if not np.all(np.isfinite(d_max)):
             raise ValueError("the segments mode needs a finite max_disparity_px")
+        if self.method not in DENSE_CORES:
+            raise ValueError(f"method must be one of {sorted(DENSE_CORES)}, got {self.method!r}")
         height, width = left8.shape
         px = np.clip(np.rint(pts[:, 0]), 0, width - 1).astype(np.int64)
         py = np.clip(np.rint(pts[:, 1]), 0, height - 1).astype(np.int64)
@@ -163,11 +174,9 @@ class EpipolarMatcher:
         y0 = max(int(py.min()) - SEGMENT_CONTEXT_ROWS, 0)
         y1 = min(int(py.max()) + SEGMENT_CONTEXT_ROWS + 1, height)
         rows = slice(y0, y1)
-        disp_left, disp_right = dense_disparities(
-            left[rows], right[rows], left8[rows], right8[rows], lo, max(n_disp, 1),
-            DENSE_P1, DENSE_P2, self.p2_gamma,
-        )  # fmt: skip
-        consistent = left_right_consistent(disp_left, disp_right, self.lr_tolerance_px)
+        disp_left, consistent = self._dense(
+            left[rows], right[rows], left8[rows], right8[rows], lo, max(n_disp, 1)
+        )
         cy = py - y0
         disparity = disp_left[cy, px]
         ok = consistent[cy, px]
@@ -188,6 +197,34 @@ class EpipolarMatcher:
         score = curves[:, 0]
         valid = ok & inside & (tpl_std >= self.min_patch_std) & (score >= self.min_score)
         return StereoResult(points_right_xy=out, score=score, valid=valid)
+
+    def _dense(
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        left8: np.ndarray,
+        right8: np.ndarray,
+        d_lo: int,
+        n_disp: int,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Left disparity map of a crop and its left-right consistent pixels, by `method`:
+        the first core's map, with the next core's answers where only that one is consistent."""
+        disp = ok = None
+        for core in DENSE_CORES[self.method]:
+            if core == "sgm":
+                disp_left, disp_right = dense_disparities(
+                    left, right, left8, right8, d_lo, n_disp, DENSE_P1, DENSE_P2, self.p2_gamma
+                )
+            else:
+                disp_left, disp_right = filtered_disparities(left, right, d_lo, n_disp)
+            consistent = left_right_consistent(disp_left, disp_right, self.lr_tolerance_px)
+            if disp is None or ok is None:
+                disp, ok = disp_left, consistent
+            else:
+                disp = np.where(~ok & consistent, disp_left, disp)
+                ok = ok | consistent
+        assert disp is not None and ok is not None
+        return disp, ok
 
     def _fill(
         self,
