@@ -2,16 +2,19 @@
 
 For each phantom (tissue, 3D print) and stage (xy, xyz) it renders 4 s random trajectories at
 80 mm/s (and a 50 mm/s control) with blur and noise on, behind the protocol's virtual mask, tracks
-them with Tracker3D (LKTracker + EpipolarMatcher, 3x3 grid in the centre template) and prints per
-seed: the paper's mean 3D error (robot frame, moved axes), the frames where the temporal tracker
-lost points, where it lost all of them, how many points it re-found, and the fewest inliers.
+them with Tracker3D (LKTracker + EpipolarMatcher, by default a 3x3 grid in the centre template)
+and prints per seed: the paper's mean 3D error (robot frame, moved axes, over the frames with a
+position), the frames where the temporal tracker lost points, where it lost all of them, how
+many points it re-found, the frames without a position and the fewest inliers.
 
     .venv/bin/python benchmarks/tracking_fast.py [--seeds 1-8] [--control-seeds 1-3]
-        [--phantoms tissue,print3d] [--stages xy,xyz] [--no-mask] [--stride N] [--cache DIR]
+        [--phantoms tissue,print3d] [--stages xy,xyz] [--no-mask] [--stride N] [--grid N]
+        [--cache DIR]
 
 `--stride N` feeds only every N-th frame, as a live loop slower than the camera does (the image
-then moves N times as far between the frames the tracker sees). `--cache DIR` keeps the rendered frames (grey, about 0.5 GB per sequence) so that a rerun only
-tracks; the first run renders (about 10 s per sequence).
+then moves N times as far between the frames the tracker sees). Frames are tracked as grey
+images. `--cache DIR` keeps them (about 0.5 GB per sequence) so that a rerun only tracks; the
+first run renders (about 10 s per sequence).
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from tracking.classical import EpipolarMatcher, LKTracker
 from tracking.geometry import StereoGeometry
 from tracking.interfaces import TrackResult
 from tracking.masking import mask_frame
+from tracking.queries import centre_template, grid_points
 from tracking.tracker3d import Tracker3D
 
 FPS = 30.0
@@ -139,14 +143,17 @@ def paper_error_mm(
     return float(np.nanmean(np.linalg.norm(d[:, list(axes)], axis=1)))
 
 
-def track(scene: Scene, window_px: tuple[int, int] | None, stride: int = 1) -> dict[str, float]:
-    """Track every `stride`-th frame of a scene once; the error, loss counts and the tracker's
-    time per pair."""
+def track(
+    scene: Scene, window_px: tuple[int, int] | None, stride: int = 1, grid: int = 3
+) -> dict[str, float]:
+    """Track every `stride`-th frame of a scene once with a grid x grid query grid in the centre
+    template; the error, loss counts and the tracker's time per pair."""
     counter = CountingTracker(LKTracker())
     tracker = Tracker3D(StereoGeometry(scene.world.calibration), counter, EpipolarMatcher())
     fed = list(range(0, len(scene.lefts), stride))
     t0 = time.perf_counter()
-    samples = [tracker.initialize(scene.frame(0, window_px))]
+    queries = grid_points(centre_template(scene.lefts[0].shape, 100), grid)
+    samples = [tracker.initialize(scene.frame(0, window_px), queries)]
     for i in fed[1:]:
         samples.extend(tracker.update(scene.frame(i, window_px)))
     samples.extend(tracker.flush())
@@ -190,12 +197,13 @@ def main() -> None:
     ap.add_argument(
         "--stride", type=int, default=1, help="feed every n-th frame (a reader losing frames)"
     )
+    ap.add_argument("--grid", type=int, default=3, help="query grid size (1 to 20)")
     ap.add_argument("--cache", type=Path, default=None, help="folder to keep rendered frames in")
     args = ap.parse_args()
     window = None if args.no_mask else VirtualMask().window_px
     print(
         f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; mask {window}, "
-        f"every {args.stride} frame(s)"
+        f"every {args.stride} frame(s), {args.grid}x{args.grid} points"
     )
     runs = [(args.speed, s) for s in _seeds(args.seeds)]
     runs += [(args.control_speed, s) for s in _seeds(args.control_seeds)]
@@ -204,7 +212,7 @@ def main() -> None:
         for stage in args.stages.split(","):
             for speed, seed in runs:
                 scene = render_scene(phantom, stage, speed, seed, args.cache)
-                r = track(scene, window, args.stride)
+                r = track(scene, window, args.stride, args.grid)
                 summary.setdefault((phantom, stage, speed), []).append(r["error_mm"])
                 print(
                     f"{phantom:8s} {stage:3s} {speed:4.0f} mm/s seed {seed}: "
