@@ -152,8 +152,8 @@ def stereo_match(
         typer.Option(
             "--method",
             help="with --segments: the dense core, sgm (semi-global matching), filter "
-            "(guided-filter cost-volume filtering) or both (sgm, then filter where sgm fails "
-            "its left-right check)",
+            "(guided-filter cost-volume filtering) or sgm+filter (semi-global matching of both "
+            "costs: the most accurate, about twice the time of sgm)",
         ),
     ] = "sgm",
 ) -> None:

@@ -48,3 +48,18 @@ def test_dense_disparities_of_a_shifted_texture_and_their_left_right_check() -> 
     bad = disp_l.copy()
     bad[30:40, 100:110] += 3.0  # a disparity the right view does not repeat
     assert not left_right_consistent(bad, disp_r, 0.5)[30:40, 100:110].any()
+
+
+def test_extra_costs_join_the_aggregation_in_each_view() -> None:
+    left = texture((60, 160), seed=5)
+    right = shifted(left, -10.0, 0.0)
+    extra = np.zeros((60, 160, 20), np.float32)
+    extra[..., 10] = 5.0  # forbid the true shift (k = 10 with d_lo = 0) in the left view only
+    extra_right = np.zeros_like(extra)
+    disp_l, disp_r = dense_disparities(
+        left, right, left, right, 0, 20, 1.0, 10.0, 8.0, extra_costs=(extra, extra_right)
+    )
+    inner = (slice(10, -10), slice(40, -10))
+    assert np.mean(np.abs(disp_l[inner] - 10.0) < 0.5) < 0.05
+    assert np.mean(np.abs(disp_r[10:-10, 10:-40] - 10.0) < 0.5) > 0.95
+    assert not left_right_consistent(disp_l, disp_r, 0.5)[inner].any()

@@ -52,7 +52,7 @@ def test_segment_fill_extrapolates_the_plane_and_falls_back_to_the_row() -> None
     assert out[1] == pytest.approx(10.0 + 0.2 * 19)  # the nearest consistent pixel on the row
 
 
-@pytest.mark.parametrize("method", ["sgm", "filter", "both"])
+@pytest.mark.parametrize("method", ["sgm", "filter", "sgm+filter"])
 def test_segments_mode_answers_hidden_points_with_the_background(method: str) -> None:
     pytest.importorskip("skimage.segmentation")
     rng = np.random.default_rng(5)  # a brighter square in front: its edge is a colour edge
@@ -107,7 +107,7 @@ def test_stereo_match_cli_filter_method(tmp_path: Path) -> None:
     args = ["stereo-match", str(tmp_path / "l.png"), str(tmp_path / "r.png")]
     args += ["--points", str(tmp_path / "in.csv"), "--out", str(tmp_path / "out.csv")]
     res = CliRunner().invoke(
-        app, [*args, "--segments", "--max-disparity", "40", "--method", "filter"]
+        app, [*args, "--segments", "--max-disparity", "40", "--method", "sgm+filter"]
     )
     assert res.exit_code == 0, res.output
     with (tmp_path / "out.csv").open(newline="") as fh:

@@ -119,6 +119,25 @@ def _grey(unit: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(unit, cv2.COLOR_BGR2GRAY)
 
 
+def filtered_costs(
+    left: np.ndarray,
+    right: np.ndarray,
+    d_lo: int,
+    n_disp: int,
+    radius: int = HOSNI_RADIUS,
+    eps: float = HOSNI_EPS,
+) -> tuple[np.ndarray, np.ndarray]:
+    """`colour_gradient_costs` indexed by the left and by the right pixel (see
+    `tracking.classical.dense.as_right_reference`), each filtered with its own view as the
+    guide and scaled by the truncated maximum (0..1: a match off the image costs 1)."""
+    cost = colour_gradient_costs(left, right, d_lo, n_disp)
+    worst = float((1.0 - HOSNI_ALPHA) * HOSNI_TAU_COLOUR + HOSNI_ALPHA * HOSNI_TAU_GRADIENT)
+    cost_right = as_right_reference(cost, d_lo, outside_cost=worst)
+    cost = GuidedFilter(_unit(left), radius, eps)(cost)
+    cost_right = GuidedFilter(_unit(right), radius, eps)(cost_right)
+    return cost / worst, cost_right / worst
+
+
 def filtered_disparities(
     left: np.ndarray,
     right: np.ndarray,
@@ -127,11 +146,7 @@ def filtered_disparities(
     radius: int = HOSNI_RADIUS,
     eps: float = HOSNI_EPS,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Left-view and right-view disparity maps (winner of the filtered costs, parabola
-    sub-pixel), each filtered with its own view as the guide, for a left-right check."""
-    cost = colour_gradient_costs(left, right, d_lo, n_disp)
-    worst = float((1.0 - HOSNI_ALPHA) * HOSNI_TAU_COLOUR + HOSNI_ALPHA * HOSNI_TAU_GRADIENT)
-    cost_right = as_right_reference(cost, d_lo, outside_cost=worst)
-    disp_left = winner_disparity(GuidedFilter(_unit(left), radius, eps)(cost), d_lo)
-    disp_right = winner_disparity(GuidedFilter(_unit(right), radius, eps)(cost_right), d_lo)
-    return disp_left, disp_right
+    """Left-view and right-view disparity maps: the winners of `filtered_costs` (parabola
+    sub-pixel), for a left-right check."""
+    cost, cost_right = filtered_costs(left, right, d_lo, n_disp, radius, eps)
+    return winner_disparity(cost, d_lo), winner_disparity(cost_right, d_lo)

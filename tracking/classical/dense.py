@@ -130,13 +130,18 @@ def dense_disparities(
     p1: float,
     p2: float,
     gamma: float,
+    extra_costs: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Left-view and right-view disparity maps, each aggregated in its own view (two SGM passes)
-    so that the left-right check compares two independent estimates."""
+    so that the left-right check compares two independent estimates. `extra_costs` (indexed
+    by the left and by the right pixel) are added to the AD-census costs before aggregation."""
     cost = ad_census_costs(left, right, left8, right8, d_lo, n_disp)
+    cost_right = as_right_reference(cost, d_lo)
+    if extra_costs is not None:
+        cost += extra_costs[0]
+        cost_right += extra_costs[1]
     disp_left = winner_disparity(aggregate_paths(cost, left8, p1, p2, gamma), d_lo)
-    cost = as_right_reference(cost, d_lo)
-    disp_right = winner_disparity(aggregate_paths(cost, right8, p1, p2, gamma), d_lo)
+    disp_right = winner_disparity(aggregate_paths(cost_right, right8, p1, p2, gamma), d_lo)
     return disp_left, disp_right
 
 

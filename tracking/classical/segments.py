@@ -75,13 +75,15 @@ def segment_fill(
     seed: int = 0,
 ) -> np.ndarray:
     """Disparities for the pixels (px, py): their segment's plane where at least `min_support`
-    of the segment's pixels are consistent inliers of it, else `row_background_fill`."""
-    rng = np.random.default_rng(seed)
+    of the segment's pixels are consistent inliers of it, else `row_background_fill`. Each
+    segment's fit draws from its own random stream, so a pixel's answer does not depend on
+    which other pixels are asked for."""
     out = row_background_fill(disparity, consistent, px, py)
     wanted = labels[py, px]
     for label in np.unique(wanted):
         ys, xs = np.nonzero(labels == label)
         keep = consistent[ys, xs]
+        rng = np.random.default_rng((seed, int(label)))
         coef, support = fit_plane(
             xs[keep], ys[keep], disparity[ys[keep], xs[keep]], tolerance_px, rng
         )

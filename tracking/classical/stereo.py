@@ -11,7 +11,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from tracking.classical.costfilter import filtered_disparities
+from tracking.classical.costfilter import filtered_costs, filtered_disparities
 from tracking.classical.dense import dense_disparities, left_right_consistent
 from tracking.classical.patches import parabola_offsets, to_grey
 from tracking.classical.segments import colour_segments, segment_fill
@@ -21,8 +21,8 @@ from tracking.interfaces import StereoResult, check_pair, check_points
 
 COST_CELLS_PER_BATCH = 1 << 22  # ray cost cells per batch of points (float32, plus temporaries)
 WindowMode = Literal["centred", "fallback", "best"]
-DenseMethod = Literal["sgm", "filter", "both"]
-DENSE_CORES = {"sgm": ("sgm",), "filter": ("filter",), "both": ("sgm", "filter")}
+DenseMethod = Literal["sgm", "filter", "sgm+filter"]
+DENSE_METHODS = ("sgm", "filter", "sgm+filter")
 SEGMENT_CONTEXT_ROWS = 48  # rows of dense context above and below the points (segments mode)
 DENSE_P1, DENSE_P2 = 1.0, 10.0  # SGM penalties on the AD-census scale (0..2) of segments mode
 
@@ -70,10 +70,10 @@ class EpipolarMatcher:
     Motorcycle, textured half, 1500 points: 90 % within 1 px (aggregate mode: 88 %), about
     4 s on 2 cores. Needs a finite `max_disparity_px` and scikit-image.
     `method` picks the dense core: "sgm" the one above; "filter" cost-volume filtering
-    (`tracking.classical.costfilter`, Hosni et al.: guided-filtered colour and gradient costs),
-    89 % on the motorcycle, about 5 s; "both" SGM, with the filter's answer where SGM fails the
-    left-right check and the filter passes it (90.5 %, no better than "sgm" beyond the spread
-    of the samples, about 9 s).
+    (`tracking.classical.costfilter`, Hosni et al.: colour and gradient costs smoothed by the
+    colour-guided filter, winner per pixel), 89 %, about 5 s; "sgm+filter" SGM over the sum of
+    the AD-census and the guided-filtered costs, about 8 s. Over all the textured pixels:
+    sgm 90.5 %, filter 89.3 %, sgm+filter 91.1 % within 1 px.
     """
 
     patch_radius: int = 12
@@ -164,8 +164,8 @@ class EpipolarMatcher:
         left8, right8, left32, right32 = images
         if not np.all(np.isfinite(d_max)):
             raise ValueError("the segments mode needs a finite max_disparity_px")
-        if self.method not in DENSE_CORES:
-            raise ValueError(f"method must be one of {sorted(DENSE_CORES)}, got {self.method!r}")
+        if self.method not in DENSE_METHODS:
+            raise ValueError(f"method must be one of {list(DENSE_METHODS)}, got {self.method!r}")
         height, width = left8.shape
         px = np.clip(np.rint(pts[:, 0]), 0, width - 1).astype(np.int64)
         py = np.clip(np.rint(pts[:, 1]), 0, height - 1).astype(np.int64)
@@ -207,24 +207,18 @@ class EpipolarMatcher:
         d_lo: int,
         n_disp: int,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Left disparity map of a crop and its left-right consistent pixels, by `method`:
-        the first core's map, with the next core's answers where only that one is consistent."""
-        disp = ok = None
-        for core in DENSE_CORES[self.method]:
-            if core == "sgm":
-                disp_left, disp_right = dense_disparities(
-                    left, right, left8, right8, d_lo, n_disp, DENSE_P1, DENSE_P2, self.p2_gamma
-                )
-            else:
-                disp_left, disp_right = filtered_disparities(left, right, d_lo, n_disp)
-            consistent = left_right_consistent(disp_left, disp_right, self.lr_tolerance_px)
-            if disp is None or ok is None:
-                disp, ok = disp_left, consistent
-            else:
-                disp = np.where(~ok & consistent, disp_left, disp)
-                ok = ok | consistent
-        assert disp is not None and ok is not None
-        return disp, ok
+        """Left disparity map of a crop and its left-right consistent pixels, by `method`."""
+        if self.method == "filter":
+            disp_left, disp_right = filtered_disparities(left, right, d_lo, n_disp)
+        else:
+            extra = (
+                filtered_costs(left, right, d_lo, n_disp) if self.method == "sgm+filter" else None
+            )
+            disp_left, disp_right = dense_disparities(
+                left, right, left8, right8, d_lo, n_disp, DENSE_P1, DENSE_P2, self.p2_gamma,
+                extra_costs=extra,
+            )  # fmt: skip
+        return disp_left, left_right_consistent(disp_left, disp_right, self.lr_tolerance_px)
 
     def _fill(
         self,
