@@ -61,6 +61,11 @@ class WorldConfig(_Strict):
     mask: MaskConfig | None = None
     checkerboard: CheckerboardSpec = Field(default_factory=CheckerboardSpec)
     light: LightConfig = Field(default_factory=LightConfig)
+    auto_exposure: bool = Field(
+        default=True,
+        description="lower the exposure (never raise it) so the image centre does not clip, as "
+        "the scope's auto exposure locked on the home view would",
+    )
     relief_scale: float = Field(
         default=1.0, ge=0, description="multiplies the phantom's relief height"
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -35,8 +36,11 @@ from mocks.world.truth import WorldTruth, default_truth, home_pose
 from protocol.calibration import StereoCalibration
 from protocol.pose import Pose
 
+log = logging.getLogger(__name__)
+
 NEWTON_STEPS = 4
 REFERENCE_DISTANCE_MM = 100.0
+AE_TARGET_DN = 235.0  # auto exposure keeps the image centre's bright end below this
 GAIN_SCALE = 128.0  # shading gain is carried as uint8 / GAIN_SCALE (up to 2x, steps of 0.8 %)
 MOTION_SUBSAMPLE = 3  # every 3rd coarse ray along each axis estimates the motion over the exposure
 
@@ -96,6 +100,30 @@ class StereoWorld:
         self._relief = np.dstack([ph.height_mm, ph.slope, np.zeros_like(ph.height_mm)])
         self._flat = not np.any(ph.height_mm)
         self._vignette = tuple(1.0 - np.float32(cfg.vignetting) * e.radius**2 for e in self.eyes)
+        self._exposure_gain = 1.0
+        if cfg.auto_exposure:
+            self._exposure_gain = self._lock_exposure()
+
+    @property
+    def exposure_gain(self) -> float:
+        """The exposure the auto exposure locked (1.0: the light as configured)."""
+        return self._exposure_gain
+
+    def _lock_exposure(self, target_dn: float = AE_TARGET_DN, steps: int = 6) -> float:
+        """The scope's auto exposure, locked on the home view before the session: the gain (<= 1)
+        that keeps the bright end (99th percentile) of the image centre below `target_dn`."""
+        T_home = self.T_cam_phantom(self.home_pose)
+        gain = 1.0
+        for _ in range(steps):
+            self._exposure_gain = gain
+            grey = cv2.cvtColor(self._shade(0, T_home), cv2.COLOR_BGRA2GRAY)
+            h, w = grey.shape
+            bright = float(np.percentile(grey[h // 3 : 2 * h // 3, w // 3 : 2 * w // 3], 99))
+            if bright <= target_dn:
+                break
+            gain *= 0.7 if bright >= 254 else target_dn / bright
+        log.debug("auto exposure locked at gain %.3f", gain)
+        return gain
 
     # ---- ground truth ------------------------------------------------------------------------
     def T_cam_phantom(self, pose: Pose) -> np.ndarray:
@@ -267,7 +295,7 @@ class StereoWorld:
         energy = self._vignette[side] * hit.ok
         if light.falloff:
             energy = energy * (REFERENCE_DISTANCE_MM**2 / dist2)
-        energy *= np.float32(light.intensity)
+        energy *= np.float32(light.intensity * self._exposure_gain)
         gain = energy * (light.ambient + (1 - light.ambient) * diffuse)
         gloss = np.float32(light.specular * ph.specular * 255.0)
         shade = np.empty((*pu.shape, 2), np.uint8)

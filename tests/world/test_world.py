@@ -133,6 +133,20 @@ def test_same_seed_and_poses_give_identical_images() -> None:
     assert np.mean(np.abs(other.astype(int) - a.render(pose_at, 0.2)[0].astype(int))) > 5
 
 
+def test_auto_exposure_keeps_the_white_print_from_clipping() -> None:
+    def clipped(world: StereoWorld) -> float:
+        grey = cv2.cvtColor(world.render_static(world.home_pose)[0], cv2.COLOR_BGR2GRAY)
+        h, w = grey.shape
+        return float(np.mean(grey[h // 3 : 2 * h // 3, w // 3 : 2 * w // 3] >= 250))
+
+    fixed = StereoWorld(WorldConfig(phantom="print3d", seed=0, auto_exposure=False))
+    auto = StereoWorld(WorldConfig(phantom="print3d", seed=0))
+    assert clipped(fixed) > 0.3  # the white print under the full light burns out ...
+    assert clipped(auto) < 0.01  # ... and the locked auto exposure keeps its texture
+    tissue = StereoWorld(WorldConfig(phantom="tissue", seed=0))
+    assert tissue.exposure_gain == 1.0  # never brighter than the light allows
+
+
 def test_eyes_exposed_at_different_times_render_each_at_its_own_time() -> None:
     world = StereoWorld(WorldConfig(phantom="tissue", seed=5, blur=True))
     p0 = world.home_pose.position
@@ -224,7 +238,7 @@ def _spread(image: np.ndarray, centre: np.ndarray, direction: np.ndarray) -> tup
         y0 : y0 + 2 * half + 1, x0 : x0 + 2 * half + 1
     ].astype(float)
     dark = np.clip(np.percentile(win, 90) - win, 0, None)
-    dark[dark < 0.05 * dark.max()] = 0
+    dark[dark < 0.15 * dark.max()] = 0  # ignore the plate's faint layer lines
     yy, xx = np.mgrid[: win.shape[0], : win.shape[1]]
     pts = np.column_stack([xx.ravel(), yy.ravel()]).astype(float)
     w = dark.ravel() / dark.sum()
