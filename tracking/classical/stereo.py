@@ -1,7 +1,7 @@
 """Sparse stereo matching on a rectified pair: ZNCC along the epipolar row with shiftable
 windows (or, with `aggregate`, semi-global matching on rays ending at each point; or, with
-`segments`, dense semi-global matching refined by colour-segment planes), LK sub-pixel
-refinement, and a left-right consistency check."""
+`segments`, dense semi-global matching or cost-volume filtering refined by colour-segment
+planes), LK sub-pixel refinement, and a left-right consistency check."""
 
 from __future__ import annotations
 
