@@ -2,7 +2,8 @@
 each disparity slice smoothed by the colour-guided filter (He et al.) of the reference view,
 so that the support of a pixel follows its colour region and stops at depth edges.
 
-Memory: a few float32 volumes of rows x width x disparities, as in `tracking.classical.dense`.
+Memory: a few float32 volumes of rows x width x disparities, as in `tracking.classical.dense`
+(the filter's temporaries are bounded by filtering a few disparities at a time).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ HOSNI_ALPHA = 0.9  # weight of the gradient term (colour: 1 - alpha)
 HOSNI_TAU_COLOUR = 7.0 / 255.0  # truncation of the colour difference (images on 0..1)
 HOSNI_TAU_GRADIENT = 2.0 / 255.0  # truncation of the x-gradient difference
 HOSNI_RADIUS, HOSNI_EPS = 9, 1e-4  # guided filter window radius (px) and regularisation
+SLICES_PER_PASS = 16  # disparities filtered together
 
 
 def _box(image: np.ndarray, radius: int) -> np.ndarray:
@@ -133,9 +135,20 @@ def filtered_costs(
     cost = colour_gradient_costs(left, right, d_lo, n_disp)
     worst = float((1.0 - HOSNI_ALPHA) * HOSNI_TAU_COLOUR + HOSNI_ALPHA * HOSNI_TAU_GRADIENT)
     cost_right = as_right_reference(cost, d_lo, outside_cost=worst)
-    cost = GuidedFilter(_unit(left), radius, eps)(cost)
-    cost_right = GuidedFilter(_unit(right), radius, eps)(cost_right)
+    cost = _filter_slices(GuidedFilter(_unit(left), radius, eps), cost)
+    cost_right = _filter_slices(GuidedFilter(_unit(right), radius, eps), cost_right)
     return cost / worst, cost_right / worst
+
+
+def _filter_slices(gf: GuidedFilter, cost: np.ndarray) -> np.ndarray:
+    """`gf` applied to a cost volume SLICES_PER_PASS disparities at a time (bounds the
+    temporaries of the filter to a few volumes of that depth)."""
+    out = np.empty_like(cost)
+    for k in range(0, cost.shape[2], SLICES_PER_PASS):
+        out[..., k : k + SLICES_PER_PASS] = gf(
+            np.ascontiguousarray(cost[..., k : k + SLICES_PER_PASS])
+        )
+    return out
 
 
 def filtered_disparities(

@@ -6,7 +6,7 @@ planes), LK sub-pixel refinement, and a left-right consistency check."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 import cv2
 import numpy as np
@@ -22,7 +22,7 @@ from tracking.interfaces import StereoResult, check_pair, check_points
 COST_CELLS_PER_BATCH = 1 << 22  # ray cost cells per batch of points (float32, plus temporaries)
 WindowMode = Literal["centred", "fallback", "best"]
 DenseMethod = Literal["sgm", "filter", "sgm+filter"]
-DENSE_METHODS = ("sgm", "filter", "sgm+filter")
+DENSE_METHODS = get_args(DenseMethod)
 SEGMENT_CONTEXT_ROWS = 48  # rows of dense context above and below the points (segments mode)
 DENSE_P1, DENSE_P2 = 1.0, 10.0  # SGM penalties on the AD-census scale (0..2) of segments mode
 
