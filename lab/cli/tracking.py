@@ -124,7 +124,9 @@ def stereo_match(
     left: Annotated[Path, typer.Argument(help="rectified left image")],
     right: Annotated[Path, typer.Argument(help="rectified right image")],
     points: Annotated[Path, typer.Option("--points", help="CSV with x,y in left pixels")],
-    out: Annotated[Path, typer.Option("--out", help="CSV to write x,y,x_right,y_right,score")],
+    out: Annotated[
+        Path, typer.Option("--out", help="CSV to write x,y,x_right,y_right,score,valid")
+    ],
     backend: Annotated[str, typer.Option("--backend", help=_BACKEND_HELP)] = "classical",
     aggregate: Annotated[
         bool,
@@ -183,9 +185,15 @@ def stereo_match(
     for (x, y), (xr, yr), s, v in zip(
         pts, result.points_right_xy, result.score, result.valid, strict=True
     ):
-        rows.append([float(x), float(y), float(xr) if v else "", float(yr) if v else "", float(s)])
-    write_csv(out, ["x", "y", "x_right", "y_right", "score"], rows)
-    print(f"{int(np.count_nonzero(result.valid))}/{len(pts)} points matched -> {out}")
+        answered = bool(np.isfinite(xr) and np.isfinite(yr))
+        right = [float(xr), float(yr)] if answered else ["", ""]
+        rows.append([float(x), float(y), *right, float(s), int(bool(v))])
+    write_csv(out, ["x", "y", "x_right", "y_right", "score", "valid"], rows)
+    answered = int(np.count_nonzero(np.isfinite(result.points_right_xy).all(axis=1)))
+    print(
+        f"{answered}/{len(pts)} points answered, {int(np.count_nonzero(result.valid))} passed "
+        f"the checks -> {out}"
+    )
 
 
 def track2d(

@@ -39,8 +39,9 @@ def test_stereo_match_writes_the_right_points(tmp_path: Path) -> None:
     )  # fmt: skip
     assert res.exit_code == 0, res.output
     rows = _rows(tmp_path / "out.csv")
-    assert list(rows[0]) == ["x", "y", "x_right", "y_right", "score"]
+    assert list(rows[0]) == ["x", "y", "x_right", "y_right", "score", "valid"]
     for row in rows:
+        assert row["valid"] == "1"
         assert abs(float(row["x"]) - float(row["x_right"]) - 23.5) < 0.1
         assert abs(float(row["y_right"]) - float(row["y"])) < 0.1
 
@@ -59,6 +60,28 @@ def test_stereo_match_aggregate_mode(tmp_path: Path) -> None:
         *args, "--out", str(tmp_path / "o2.csv"), "--aggregate", "--backend", "cotracker3"
     )
     assert res.exit_code == 2 and "classical backend only" in res.output
+
+
+def test_stereo_match_writes_filled_answers_marked_not_valid(tmp_path: Path) -> None:
+    rng = np.random.default_rng(5)
+    back = cv2.GaussianBlur((rng.random((120, 400)) * 255).astype(np.uint8), (0, 0), 1.0)
+    front = cv2.GaussianBlur((rng.random((120, 100)) * 255).astype(np.uint8), (0, 0), 1.0)
+    left = back.copy()
+    left[:, 150:250] = front
+    right = shifted(back, -20.0, 0.0)
+    right[:, 110:210] = front  # the nearer square hides left columns 130..150 from the right view
+    cv2.imwrite(str(tmp_path / "l.png"), left)
+    cv2.imwrite(str(tmp_path / "r.png"), right)
+    pts = _points(tmp_path / "in.csv", [(140, 60), (100, 60)])
+    res = _invoke(
+        "stereo-match", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--points", str(pts),
+        "--out", str(tmp_path / "out.csv"), "--aggregate", "--max-disparity", "60",
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    hidden, seen = _rows(tmp_path / "out.csv")
+    assert hidden["valid"] == "0" and seen["valid"] == "1"
+    assert abs(float(hidden["x"]) - float(hidden["x_right"]) - 20.0) < 1.0  # the background's
+    assert "2/2 points answered, 1 passed" in res.output
 
 
 def test_track2d_on_a_folder_of_images(tmp_path: Path) -> None:
