@@ -37,7 +37,8 @@ def evaluate(
         float, typer.Option("--latency-s", help="video-to-robot latency to apply (s)")
     ] = 0.0,
     estimate_latency: Annotated[
-        bool, typer.Option("--estimate-latency", help="estimate the latency from the motion instead")
+        bool,
+        typer.Option("--estimate-latency", help="estimate the latency from the motion instead"),
     ] = False,
     include_incomplete: Annotated[
         bool, typer.Option("--include-incomplete", help="also evaluate runs that did not finish")
