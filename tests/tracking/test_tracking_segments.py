@@ -113,3 +113,13 @@ def test_stereo_match_cli_filter_method(tmp_path: Path) -> None:
     with (tmp_path / "out.csv").open(newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert [abs(float(r["x"]) - float(r["x_right"]) - 23.0) < 0.3 for r in rows] == [True] * 2
+
+
+def test_segments_mode_refuses_a_problem_too_big_for_its_memory_limit() -> None:
+    img = texture((200, 320), seed=3)
+    m = EpipolarMatcher(segments=True, max_disparity_px=64, dense_memory_limit_gb=0.01)
+    pts = np.array([[100.0, 20.0], [200.0, 180.0]])  # 200 rows x 320 px x 65 disparities
+    with pytest.raises(ValueError, match=r"about 0\.1 GB for 200 rows x 320 px x 65 disparities"):
+        m.match(img, shifted(img, -10.0, 0.0), pts)
+    roomy = EpipolarMatcher(segments=True, max_disparity_px=64, dense_memory_limit_gb=0.2)
+    assert roomy.match(img, shifted(img, -10.0, 0.0), pts).valid.any()

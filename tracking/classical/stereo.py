@@ -25,6 +25,9 @@ DenseMethod = Literal["sgm", "filter", "sgm+filter"]
 DENSE_METHODS = get_args(DenseMethod)
 SEGMENT_CONTEXT_ROWS = 48  # rows of dense context above and below the points (segments mode)
 DENSE_P1, DENSE_P2 = 1.0, 10.0  # SGM penalties on the AD-census scale (0..2) of segments mode
+# Peak memory of segments mode in float32 cost volumes (rows x width x disparities), measured on
+# a 1080p pair with 65 disparities: 2.0 GB for sgm, 3.2 GB for sgm+filter (about 4 and 6 volumes).
+DENSE_PEAK_VOLUMES = 6
 
 
 def window_offsets(radius: int, shifted: bool) -> np.ndarray:
@@ -100,6 +103,7 @@ class EpipolarMatcher:
     plane_tolerance_px: float = 1.0
     plane_min_support: float = 0.1
     method: DenseMethod = "sgm"
+    dense_memory_limit_gb: float = 8.0
 
     def match(self, left: np.ndarray, right: np.ndarray, points_xy: np.ndarray) -> StereoResult:
         """Match `points_xy` (left rectified pixels) into the right image."""
@@ -174,6 +178,7 @@ class EpipolarMatcher:
         y0 = max(int(py.min()) - SEGMENT_CONTEXT_ROWS, 0)
         y1 = min(int(py.max()) + SEGMENT_CONTEXT_ROWS + 1, height)
         rows = slice(y0, y1)
+        self._check_dense_memory(y1 - y0, width, max(n_disp, 1))
         disp_left, consistent = self._dense(
             left[rows], right[rows], left8[rows], right8[rows], lo, max(n_disp, 1)
         )
@@ -197,6 +202,16 @@ class EpipolarMatcher:
         score = curves[:, 0]
         valid = ok & inside & (tpl_std >= self.min_patch_std) & (score >= self.min_score)
         return StereoResult(points_right_xy=out, score=score, valid=valid)
+
+    def _check_dense_memory(self, rows: int, width: int, n_disp: int) -> None:
+        """Refuse, before allocating, a dense problem whose cost volumes would exceed the limit."""
+        need_gb = DENSE_PEAK_VOLUMES * rows * width * n_disp * 4 / 1e9
+        if need_gb > self.dense_memory_limit_gb:
+            raise ValueError(
+                f"the segments mode would need about {need_gb:.1f} GB for {rows} rows x {width} px "
+                f"x {n_disp} disparities (dense_memory_limit_gb {self.dense_memory_limit_gb:g}): "
+                "lower max_disparity_px, match points from fewer rows per call, or raise the limit"
+            )
 
     def _dense(
         self,
