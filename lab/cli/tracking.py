@@ -142,7 +142,7 @@ def stereo_match(
             "--segments",
             help="classical only: dense semi-global matching with colour-segment planes for "
             "occluded and inconsistent points (offline accuracy, seconds per pair; needs "
-            "--max-disparity and scikit-image)",
+            "--max-disparity)",
         ),
     ] = False,
     max_disparity: Annotated[
@@ -178,7 +178,7 @@ def stereo_match(
         pts = read_points_csv(points)
         left_img, right_img = read_image(left), read_image(right)
         result = make_stereo_matcher(backend, **options).match(left_img, right_img, pts)
-    except (*_ERRORS, ImportError) as err:  # ImportError: --segments without scikit-image
+    except _ERRORS as err:
         _fail(err)
         return
     rows: list[list[object]] = []

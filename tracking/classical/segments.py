@@ -17,13 +17,9 @@ MIN_PLANE_PIXELS = 20  # consistent inliers a plane needs
 
 def colour_segments(image: np.ndarray, scale: float, min_size: int) -> np.ndarray:
     """Graph-based over-segmentation (Felzenszwalb) of an H x W x 3 or H x W image: labels
-    (H, W) from 0. Needs scikit-image."""
-    try:
-        from skimage.segmentation import felzenszwalb
-    except ImportError as err:  # an optional dependency of the offline mode only
-        raise ImportError(
-            "the segment refinement needs scikit-image (pip install scikit-image)"
-        ) from err
+    (H, W) from 0."""
+    from skimage.segmentation import felzenszwalb  # imported here: slow, and offline mode only
+
     channel_axis = -1 if image.ndim == 3 else None
     return felzenszwalb(image, scale=scale, sigma=0.5, min_size=min_size, channel_axis=channel_axis)
 

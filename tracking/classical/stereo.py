@@ -71,7 +71,7 @@ class EpipolarMatcher:
     `tracking.classical.segments`), else the background disparity on their row. Every point
     gets an answer (inside its range); `valid` is the left-right check, texture and score.
     Motorcycle, textured half, 1500 points: 90 % within 1 px (aggregate mode: 88 %), about
-    4 s on 2 cores. Needs a finite `max_disparity_px` and scikit-image.
+    4 s on 2 cores. Needs a finite `max_disparity_px`.
     `method` picks the dense core: "sgm" the one above; "filter" cost-volume filtering
     (`tracking.classical.costfilter`, Hosni et al.: colour and gradient costs smoothed by the
     colour-guided filter, winner per pixel), 89 %, about 5 s; "sgm+filter" SGM over the sum of
