@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from tracking_scenes import paper_error_mm, sequence, shifted, texture
+from tracking_scenes import occluded_square, paper_error_mm, sequence, shifted, texture
 from typer.testing import CliRunner
 
 from lab.cli import app
@@ -63,13 +63,7 @@ def test_stereo_match_aggregate_mode(tmp_path: Path) -> None:
 
 
 def test_stereo_match_writes_filled_answers_marked_not_valid(tmp_path: Path) -> None:
-    rng = np.random.default_rng(5)
-    back = cv2.GaussianBlur((rng.random((120, 400)) * 255).astype(np.uint8), (0, 0), 1.0)
-    front = cv2.GaussianBlur((rng.random((120, 100)) * 255).astype(np.uint8), (0, 0), 1.0)
-    left = back.copy()
-    left[:, 150:250] = front
-    right = shifted(back, -20.0, 0.0)
-    right[:, 110:210] = front  # the nearer square hides left columns 130..150 from the right view
+    left, right = occluded_square()  # left columns 130..150 hidden from the right view
     cv2.imwrite(str(tmp_path / "l.png"), left)
     cv2.imwrite(str(tmp_path / "r.png"), right)
     pts = _points(tmp_path / "in.csv", [(140, 60), (100, 60)])

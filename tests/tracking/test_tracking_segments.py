@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from tracking_scenes import shifted, texture
+from tracking_scenes import occluded_square, shifted, texture
 from typer.testing import CliRunner
 
 from lab.cli import app
@@ -55,13 +55,8 @@ def test_segment_fill_extrapolates_the_plane_and_falls_back_to_the_row() -> None
 @pytest.mark.parametrize("method", ["sgm", "filter", "sgm+filter"])
 def test_segments_mode_answers_hidden_points_with_the_background(method: str) -> None:
     pytest.importorskip("skimage.segmentation")
-    rng = np.random.default_rng(5)  # a brighter square in front: its edge is a colour edge
-    back = cv2.GaussianBlur((rng.random((120, 400)) * 110).astype(np.uint8), (0, 0), 1.0)
-    front = cv2.GaussianBlur((rng.random((120, 100)) * 110 + 145).astype(np.uint8), (0, 0), 1.0)
-    left = back.copy()
-    left[:, 150:250] = front
-    right = shifted(back, -20.0, 0.0)
-    right[:, 110:210] = front  # the nearer square moves 40 px and hides left columns 130..150
+    # a brighter square in front: its edge is a colour edge
+    left, right = occluded_square(back_levels=(0.0, 110.0), front_levels=(145.0, 255.0))
     pts = np.array([[140.0, 60.0], [100.0, 60.0], [200.0, 60.0], [10.0, 60.0]])
     m = EpipolarMatcher(
         patch_radius=3, max_disparity_px=60, lr_tolerance_px=0.5, segments=True, method=method

@@ -3,10 +3,9 @@ matcher's aggregate mode on pairs of known disparity."""
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
-from tracking_scenes import shifted, texture
+from tracking_scenes import occluded_square, shifted, texture
 
 from tracking.classical import EpipolarMatcher
 from tracking.classical.sgm import aggregate_rays, census, ray_costs, ray_intensity_steps
@@ -57,13 +56,7 @@ def test_aggregate_mode_sub_pixel_disparity(disparity_px: float) -> None:
 
 
 def test_aggregate_mode_fills_occluded_points_from_the_background() -> None:
-    rng = np.random.default_rng(5)
-    back = cv2.GaussianBlur((rng.random((120, 400)) * 255).astype(np.uint8), (0, 0), 1.0)
-    front = cv2.GaussianBlur((rng.random((120, 100)) * 255).astype(np.uint8), (0, 0), 1.0)
-    left = back.copy()
-    left[:, 150:250] = front
-    right = shifted(back, -20.0, 0.0)
-    right[:, 110:210] = front  # hides left columns 130..150
+    left, right = occluded_square()  # left columns 130..150 hidden from the right view
     pts = np.array([[140.0, 60.0], [100.0, 60.0], [200.0, 60.0], [10.0, 60.0]])
     res = EpipolarMatcher(
         patch_radius=3, max_disparity_px=60, aggregate=True, fill_occlusions=True

@@ -6,7 +6,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from tracking_scenes import shifted, texture
+from tracking_scenes import occluded_square, shifted, texture
 
 from tracking.classical import EpipolarMatcher
 
@@ -214,13 +214,7 @@ def test_motorcycle_sparse_matcher_meets_the_requirement(segment_figures) -> Non
 
 
 def test_occluded_points_are_filled_from_the_background() -> None:
-    rng = np.random.default_rng(5)
-    back = cv2.GaussianBlur((rng.random((120, 400)) * 255).astype(np.uint8), (0, 0), 1.0)
-    front = cv2.GaussianBlur((rng.random((120, 100)) * 255).astype(np.uint8), (0, 0), 1.0)
-    left = back.copy()
-    left[:, 150:250] = front
-    right = shifted(back, -20.0, 0.0)
-    right[:, 110:210] = front  # the nearer square moves 40 px and hides left columns 130..150
+    left, right = occluded_square()  # left columns 130..150 hidden from the right view
     pts = np.array([[140.0, 60.0], [100.0, 60.0], [200.0, 60.0]])
     plain = EpipolarMatcher(patch_radius=3, max_disparity_px=60, windows="best").match(
         left, right, pts

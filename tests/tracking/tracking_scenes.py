@@ -49,6 +49,27 @@ class Sequence:
     axes: tuple[int, ...]
 
 
+def occluded_square(
+    back_levels: tuple[float, float] = (0.0, 255.0),
+    front_levels: tuple[float, float] = (0.0, 255.0),
+) -> tuple[np.ndarray, np.ndarray]:
+    """A rectified grey pair (120 x 400): a background at 20 px disparity and a nearer square
+    (left columns 150..250) at 40 px that hides left columns 130..150 from the right view.
+    Textures are uniform noise between the given grey levels, blurred a little."""
+    rng = np.random.default_rng(5)
+
+    def noise(shape: tuple[int, int], levels: tuple[float, float]) -> np.ndarray:
+        lo, hi = levels
+        return cv2.GaussianBlur((rng.random(shape) * (hi - lo) + lo).astype(np.uint8), (0, 0), 1.0)
+
+    back, front = noise((120, 400), back_levels), noise((120, 100), front_levels)
+    left = back.copy()
+    left[:, 150:250] = front
+    right = shifted(back, -20.0, 0.0)
+    right[:, 110:210] = front
+    return left, right
+
+
 @lru_cache(maxsize=2)
 def world(phantom: str = "tissue") -> StereoWorld:
     """The simulated world with blur and sensor noise on (cached)."""
