@@ -205,7 +205,9 @@ def test_motorcycle_filtered_costs_help_semi_global_matching(segment_figures) ->
     "730 visible points within 3 px of a depth edge, 5 of the 607 farther away, 3 of the 46 "
     "whose match is off the image. Neither cost-volume filtering alone (88.8 %) nor fusions of "
     "its answers with SGM's (90.5-90.9 %) nor fronto-parallel adaptive-support windows at "
-    "the points close the gap",
+    "the points close the gap. benchmarks/stereo_motorcycle.py: even given the true "
+    "disparities of every visible pixel, the occlusion fills get 62-67 % of the hidden points "
+    "right (the matcher 38.8 %), so the target leaves almost nothing else to miss",
 )
 def test_motorcycle_sparse_matcher_meets_the_requirement(segment_figures) -> None:
     f = segment_figures["sgm+filter"][0]

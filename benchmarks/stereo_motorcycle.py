@@ -1,0 +1,206 @@
+"""Where the offline stereo matcher misses on the Middlebury motorcycle pair, and how far an
+occlusion fill could go at best.
+
+The pair and its ground truth come with scikit-image (quarter size, 741 x 500). The points are
+the tests' "textured half": pixels with ground truth whose 5x5 Shi-Tomasi response is above its
+median. The script matches all of them in the segments mode of the epipolar matcher and prints
+
+- within 1 px over all of them and over the tests' 1500-point samples (`--seeds`);
+- the misses split by what the ground truth says of each point: hidden in the right view (a
+  nearer surface projects onto its match; found by z-buffering the ground truth along each row),
+  matched off the right image, visible within 3 px of a depth edge, visible farther away; with
+  how many of each passed the left-right check (`valid`) while wrong;
+- ceilings for the hidden points: the two fills the matcher uses (row background, colour-segment
+  plane) and an 8-direction colour-guided one, fed with the *true* disparities of the visible pixels, i.e. what they would give if
+  everything visible were matched perfectly;
+- how well the visible misses match pixelwise: the median colour difference between a point and
+  the right image at its answer, against the same at its true disparity.
+
+    .venv/bin/python benchmarks/stereo_motorcycle.py [--method sgm+filter] [--seeds 0-3]
+
+About 30 s with sgm+filter on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import cv2
+import numpy as np
+from skimage import data as skdata
+
+from tracking.classical import EpipolarMatcher
+from tracking.classical.segments import colour_segments, row_background_fill, segment_fill
+
+SAMPLE_POINTS = 1500
+TARGET_WITHIN_1 = 0.93
+EDGE_JUMP_PX = 1.5  # a depth edge: ground truth steps by more than this between neighbours
+NEAR_EDGE_PX = 3.0
+SUBSAMPLES = 4  # per pixel, when z-buffering the ground truth along a row
+RAY_PX = 60  # reach of the 8-direction fill
+
+
+def load_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Left and right (BGR), left ground-truth disparity (nan where none), textured-half mask."""
+    left_rgb, right_rgb, disp = skdata.stereo_motorcycle()
+    left = cv2.cvtColor(left_rgb, cv2.COLOR_RGB2BGR)
+    right = cv2.cvtColor(right_rgb, cv2.COLOR_RGB2BGR)
+    grey = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    response = cv2.cornerMinEigenVal(grey, 5)
+    has_truth = np.isfinite(disp)
+    textured = has_truth & (response > np.median(response[has_truth]))
+    return left, right, np.where(has_truth, disp, np.nan), textured
+
+
+def hidden_in_right(disp: np.ndarray) -> np.ndarray:
+    """Left pixels with ground truth that the right camera does not see: along each row the
+    ground-truth surface (linear between neighbours closer than EDGE_JUMP_PX) is projected into
+    the right view, keeping the nearest disparity per half-pixel; a pixel is hidden where a
+    surface more than 1 px nearer covers its match."""
+    h, w = disp.shape
+    k = np.arange(SUBSAMPLES) / SUBSAMPLES
+    hidden = np.zeros((h, w), dtype=bool)
+    for y in range(h):
+        d = disp[y]
+        nxt = np.append(d[1:], np.nan)
+        same = np.abs(nxt - d) < EDGE_JUMP_PX
+        slope = np.where(same, nxt - d, 0.0)
+        d_sub = d[:, None] + slope[:, None] * k[None, :]
+        x_sub = np.arange(w)[:, None] + k[None, :]
+        ok = np.isfinite(d_sub)
+        x_right = (x_sub - d_sub)[ok]
+        bins = np.rint(x_right * SUBSAMPLES).astype(np.int64)
+        inside = (bins >= 0) & (bins < w * SUBSAMPLES)
+        nearest = np.full(w * SUBSAMPLES, -np.inf, np.float32)
+        np.maximum.at(nearest, bins[inside], d_sub[ok][inside].astype(np.float32))
+        nearest = cv2.dilate(nearest[None, :], np.ones((1, SUBSAMPLES + 1), np.uint8))[0]
+        valid = np.isfinite(d) & (np.arange(w) - d >= 0)
+        at = np.clip(np.rint((np.arange(w) - np.nan_to_num(d)) * SUBSAMPLES), 0, w * SUBSAMPLES - 1)
+        hidden[y] = valid & (nearest[at.astype(np.int64)] > np.nan_to_num(d) + 1.0)
+    return hidden
+
+
+def near_depth_edge(disp: np.ndarray) -> np.ndarray:
+    """Pixels within NEAR_EDGE_PX of a ground-truth step of more than EDGE_JUMP_PX."""
+    d = np.nan_to_num(disp)
+    step = np.zeros(d.shape, dtype=bool)
+    step[:, 1:] |= np.abs(np.diff(d, axis=1)) > EDGE_JUMP_PX
+    step[1:, :] |= np.abs(np.diff(d, axis=0)) > EDGE_JUMP_PX
+    dist = cv2.distanceTransform((~step).astype(np.uint8), cv2.DIST_L2, 3)
+    return dist <= NEAR_EDGE_PX
+
+
+def eight_way_colour_fill(
+    image: np.ndarray, disparity: np.ndarray, known: np.ndarray, xs: np.ndarray, ys: np.ndarray
+) -> np.ndarray:
+    """For pixels (xs, ys): the disparity of the first `known` pixel met in each of 8 directions
+    (up to RAY_PX), and of those not nearer than their median, the one closest in colour."""
+    h, w = known.shape
+    image = image.astype(np.float32)
+    found = np.full((len(xs), 8), np.nan)
+    colour = np.full((len(xs), 8), np.inf)
+    rays = [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, -1), (1, -1), (-1, 1)]
+    for k, (dx, dy) in enumerate(rays):
+        for step in range(1, RAY_PX + 1):
+            x, y = xs + dx * step, ys + dy * step
+            inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+            x, y = np.clip(x, 0, w - 1), np.clip(y, 0, h - 1)
+            hit = inside & known[y, x] & np.isnan(found[:, k])
+            found[hit, k] = disparity[y[hit], x[hit]]
+            colour[hit, k] = np.abs(image[y[hit], x[hit]] - image[ys[hit], xs[hit]]).mean(axis=1)
+    far_half = found <= np.nanmedian(found, axis=1, keepdims=True) + 0.5
+    pick = np.argmin(np.where(far_half, colour, np.inf), axis=1)
+    return found[np.arange(len(xs)), pick]
+
+
+def colour_difference(left: np.ndarray, right: np.ndarray, xs, ys, disparity) -> np.ndarray:
+    """Mean absolute colour difference (0..255) of left pixels and the right image at x - d."""
+    map_x = (xs - disparity).astype(np.float32)[None, :]
+    map_y = ys.astype(np.float32)[None, :]
+    sampled = cv2.remap(right, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.abs(left[ys, xs].astype(np.float32) - sampled[0].astype(np.float32)).mean(axis=1)
+
+
+def sample_index(n_textured: int, seed: int) -> np.ndarray:
+    """The tests' sample: SAMPLE_POINTS of the textured pixels (row-major order), by seed."""
+    return np.random.default_rng(seed).choice(n_textured, SAMPLE_POINTS, replace=False)
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'0-3' or '0,2,5'."""
+    if "-" in text:
+        lo, hi = text.split("-")
+        return list(range(int(lo), int(hi) + 1))
+    return [int(s) for s in text.split(",")]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--method", default="sgm+filter", choices=["sgm", "filter", "sgm+filter"])
+    ap.add_argument("--seeds", default="0-3", type=parse_seeds)
+    args = ap.parse_args()
+
+    left, right, disp, textured = load_pair()
+    ys, xs = np.nonzero(textured)
+    truth = disp[ys, xs]
+    t0 = time.perf_counter()
+    matcher = EpipolarMatcher(
+        patch_radius=3, max_disparity_px=64, refine_lk=False, lr_tolerance_px=0.5,
+        segments=True, method=args.method,
+    )  # fmt: skip
+    res = matcher.match(left, right, np.column_stack([xs, ys]).astype(np.float64))
+    match_s = time.perf_counter() - t0
+    answer = xs - res.points_right_xy[:, 0]
+    right_ = np.abs(answer - truth) <= 1.0
+    n = len(xs)
+    print(f"segments mode, method {args.method}: {n} textured pixels matched in {match_s:.1f} s")
+    print(f"within 1 px: {right_.mean():.2%} of all ({n - right_.sum()} misses; "
+          f"{TARGET_WITHIN_1:.0%} allows {int((1 - TARGET_WITHIN_1) * n)})")  # fmt: skip
+    for seed in args.seeds:
+        pick = sample_index(n, seed)
+        print(f"  sample of seed {seed}: {right_[pick].mean():.2%} within 1 px")
+
+    hidden = hidden_in_right(disp)[ys, xs]
+    off_image = (xs - truth) < 0
+    near = near_depth_edge(disp)[ys, xs]
+    visible = ~hidden & ~off_image
+    groups = {
+        "hidden in the right view": hidden,
+        "match off the right image": off_image,
+        f"visible, within {NEAR_EDGE_PX:g} px of a depth edge": visible & near,
+        "visible, farther from edges": visible & ~near,
+    }
+    print(
+        f"\n{'':44s} {'points':>7s} {'share':>6s} {'right':>6s} {'misses':>7s} {'valid&wrong':>12s}"
+    )
+    for name, sel in groups.items():
+        miss = sel & ~right_
+        print(f"{name:44s} {sel.sum():7d} {sel.mean():6.1%} {right_[sel].mean():6.1%} "
+              f"{miss.sum():7d} {(miss & res.valid).sum():12d}")  # fmt: skip
+
+    visible_all = np.isfinite(disp) & ~hidden_in_right(disp)
+    hy, hx = ys[hidden], xs[hidden]
+    row_fill = row_background_fill(np.nan_to_num(disp), visible_all, hx, hy)
+    labels = colour_segments(left, matcher.segment_scale, matcher.segment_min_size)
+    plane_fill = segment_fill(
+        np.nan_to_num(disp), visible_all, labels, hx, hy,
+        matcher.plane_tolerance_px, matcher.plane_min_support,
+    )  # fmt: skip
+    print("\nhidden points with the true disparities of every visible pixel (a fill's ceiling):")
+    print(f"  row background fill:   {np.mean(np.abs(row_fill - truth[hidden]) <= 1):.1%} right")
+    print(f"  colour-segment planes: {np.mean(np.abs(plane_fill - truth[hidden]) <= 1):.1%} right")
+    eight_way = eight_way_colour_fill(left, np.nan_to_num(disp), visible_all, hx, hy)
+    print(f"  8 directions, by colour: {np.mean(np.abs(eight_way - truth[hidden]) <= 1):.1%} right")
+    print(f"  the matcher:           {right_[hidden].mean():.1%} right")
+
+    miss = visible & ~right_
+    at_answer = colour_difference(left, right, xs[miss], ys[miss], answer[miss])
+    at_truth = colour_difference(left, right, xs[miss], ys[miss], truth[miss])
+    print("\nvisible misses, median colour difference to the right image (0..255): "
+          f"{np.median(at_answer):.1f} at the answer, {np.median(at_truth):.1f} at the truth; "
+          f"the answer matches better for {np.mean(at_answer < at_truth):.0%} of them")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
