@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from tracking_scenes import occluded_square, shifted, texture
 
+from benchmarks.stereo_motorcycle import load_pair, sample_index
 from tracking.classical import EpipolarMatcher
 
 
@@ -65,20 +66,9 @@ def test_bad_input_is_a_clear_error() -> None:
 
 @pytest.fixture(scope="module")
 def motorcycle() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The pair (BGR), its left ground-truth disparity (x_right = x_left - d; not finite where
-    there is none), and the mask of the more textured half of the pixels with ground truth:
-    Shi-Tomasi response (5x5) above its median there. Of the measures tried (Shi-Tomasi 3/5/7,
-    intensity variance and gradient energy 3/5/7) it gives the SGBM figures closest to the
-    issue's 88 % answers, 88 % of them within 1 px (89.2 %, 88.9 %)."""
-    skdata = pytest.importorskip("skimage.data")
-    left_rgb, right_rgb, disp = skdata.stereo_motorcycle()
-    left = cv2.cvtColor(left_rgb, cv2.COLOR_RGB2BGR)
-    right = cv2.cvtColor(right_rgb, cv2.COLOR_RGB2BGR)
-    grey = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY).astype(np.float32)
-    trackability = cv2.cornerMinEigenVal(grey, 5)
-    valid = np.isfinite(disp)
-    textured = valid & (trackability > np.median(trackability[valid]))
-    return left, right, disp, textured
+    """The pair (BGR), its left ground truth and the textured half of the pixels that have one,
+    as `benchmarks/stereo_motorcycle.py` reads them (the benchmark breaks the misses down)."""
+    return load_pair()
 
 
 @pytest.fixture(scope="module")
@@ -128,7 +118,7 @@ def test_motorcycle_sparse_matcher_beats_sgbm(motorcycle_figures) -> None:
 
 def _sample(textured: np.ndarray, seed: int) -> np.ndarray:
     ys, xs = np.nonzero(textured)
-    pick = np.random.default_rng(seed).choice(len(xs), 1500, replace=False)
+    pick = sample_index(len(xs), seed)
     return np.column_stack([xs[pick], ys[pick]]).astype(np.float64)
 
 
