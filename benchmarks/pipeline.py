@@ -21,12 +21,12 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
 from mocks.world import StereoWorld, WorldConfig
-from protocol.pose import Pose
 from protocol.records import FrameMeta, StereoFrame
 from protocol.trajectory import TrajectorySpec, generate_trajectory
 from tracking.backends import make_point_tracker, make_stereo_matcher
@@ -43,10 +43,7 @@ def render(n_frames: int, speed_mm_s: float) -> tuple[StereoWorld, list[StereoFr
     world = StereoWorld(WorldConfig(phantom="tissue", seed=0, blur=True, noise_sigma=2.0))
     spec = TrajectorySpec(stage="xyz", speed_mm_s=speed_mm_s, duration_s=n_frames / FPS, seed=3)
     traj = generate_trajectory(spec)
-    home = world.home_pose
-
-    def pose_at(t_s: float) -> Pose:
-        return home.with_position(home.position + traj.position_at(t_s))
+    pose_at = partial(traj.pose_at, world.home_pose)
 
     frames = []
     for i in range(n_frames):

@@ -23,6 +23,7 @@ import argparse
 import os
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -30,7 +31,6 @@ import numpy as np
 
 from mocks.world import StereoWorld, WorldConfig
 from protocol.plan import VirtualMask
-from protocol.pose import Pose
 from protocol.records import FrameMeta, StereoFrame
 from protocol.trajectory import STAGE_AXES, TrajectorySpec, generate_trajectory
 from tracking.classical import EpipolarMatcher, LKTracker
@@ -79,10 +79,7 @@ def render_scene(
     world = _world(phantom)
     spec = TrajectorySpec(stage=stage, speed_mm_s=speed_mm_s, duration_s=DURATION_S, seed=seed)
     traj = generate_trajectory(spec)
-    home = world.home_pose
-
-    def pose_at(t_s: float) -> Pose:
-        return home.with_position(home.position + traj.position_at(t_s))
+    pose_at = partial(traj.pose_at, world.home_pose)
 
     n = round(DURATION_S * FPS)
     truth = np.array([world.target_cam_mm(pose_at(i / FPS)) for i in range(n)])

@@ -12,7 +12,9 @@ import sys
 from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass, field
+from pathlib import Path
 
+import cv2
 import numpy as np
 
 from drivers.robot import Robot
@@ -21,6 +23,7 @@ from mocks.cameras import CameraFaults, MockStereoCamera
 from mocks.world import CheckerboardSpec, StereoWorld, WorldConfig
 from protocol.pose import Pose
 from protocol.rig import RigConfig
+from protocol.trajectory import TrajectorySpec, generate_trajectory
 
 log = logging.getLogger(__name__)
 
@@ -147,3 +150,29 @@ def build_mock_rig(config: RigConfig) -> Rig:
         board_centre_tool_mm=config.board.centre_tool_mm or _board_centre(mount),
         _stack=stack,
     )
+
+
+def render_simulated_pairs(
+    out: Path, phantom: str, frames: int, blur: bool, speed_mm_s: float, seed: int, fps: float
+) -> None:
+    """Write `frames` simulated pairs (left_NNN.png / right_NNN.png, from t = 0.5 s at `fps`)
+    along a random xyz path at `speed_mm_s` about the home pose (still at 0), and the scope's
+    calibration (stereo.yaml), into `out`."""
+    world = StereoWorld(WorldConfig(phantom=phantom, seed=seed, blur=blur))  # type: ignore[arg-type]
+    home = world.home_pose
+    path = None
+    if speed_mm_s > 0:
+        spec = TrajectorySpec(
+            stage="xyz", speed_mm_s=speed_mm_s, duration_s=frames / fps + 1.0, seed=seed
+        )
+        path = generate_trajectory(spec)
+
+    def pose_at(t_s: float) -> Pose:
+        return home if path is None else path.pose_at(home, t_s)
+
+    out.mkdir(parents=True, exist_ok=True)
+    for i in range(frames):
+        left, right = world.render(pose_at, 0.5 + i / fps)
+        cv2.imwrite(str(out / f"left_{i:03d}.png"), left)
+        cv2.imwrite(str(out / f"right_{i:03d}.png"), right)
+    world.calibration.save(out / "stereo.yaml")

@@ -16,6 +16,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from protocol.pose import Pose
+
 Stage = Literal["z", "xy", "xyz"]
 STAGE_AXES: dict[str, tuple[int, ...]] = {"z": (2,), "xy": (0, 1), "xyz": (0, 1, 2)}
 _STAGE_CODE = {"z": 1, "xy": 2, "xyz": 3}
@@ -60,6 +62,10 @@ class Trajectory:
         t = np.atleast_1d(np.asarray(t_s, dtype=float))
         out = np.stack([np.interp(t, self.t_s, self.position_mm[:, k]) for k in range(3)], axis=1)
         return out[0] if np.ndim(t_s) == 0 else out
+
+    def pose_at(self, home: Pose, t_s: float) -> Pose:
+        """The tool pose at `t_s`: `home` moved by the path's offset, its orientation kept."""
+        return home.with_position(home.position + self.position_at(t_s))
 
     def resample(self, rate_hz: float) -> Trajectory:
         """The same path on a uniform grid at `rate_hz` (last sample at the end time)."""

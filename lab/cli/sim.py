@@ -5,12 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated
 
-import cv2
 import typer
 
-from mocks.world import StereoWorld, WorldConfig
-from protocol.pose import Pose
-from protocol.trajectory import TrajectorySpec, generate_trajectory
+from lab.mock_rig import render_simulated_pairs
 
 FPS = 30.0
 
@@ -32,27 +29,7 @@ def sim_render(
     """Render frames at 30 FPS along a random XYZ trajectory around the home pose."""
     if phantom not in ("tissue", "print3d", "checkerboard"):
         raise typer.BadParameter("must be tissue, print3d or checkerboard", param_hint="--phantom")
-    world = StereoWorld(WorldConfig(phantom=phantom, seed=seed, blur=blur))  # type: ignore[arg-type]
-    home = world.home_pose.position
-    if speed_mm_s > 0:
-        spec = TrajectorySpec(
-            stage="xyz", speed_mm_s=speed_mm_s, duration_s=frames / FPS + 1.0, seed=seed
-        )
-        path = generate_trajectory(spec)
-
-        def pose_at(t: float) -> Pose:
-            return world.home_pose.with_position(home + path.position_at(max(t, 0.0)))
-    else:
-
-        def pose_at(t: float) -> Pose:
-            return world.home_pose
-
-    out.mkdir(parents=True, exist_ok=True)
-    for i in range(frames):
-        left, right = world.render(pose_at, 0.5 + i / FPS)
-        cv2.imwrite(str(out / f"left_{i:03d}.png"), left)
-        cv2.imwrite(str(out / f"right_{i:03d}.png"), right)
-    world.calibration.save(out / "stereo.yaml")
+    render_simulated_pairs(out, phantom, frames, blur, speed_mm_s, seed, FPS)
     print(f"wrote {frames} {phantom} pairs and stereo.yaml to {out}")
 
 

@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from protocol.pose import Pose
 from protocol.trajectory import STAGE_AXES, TrajectorySpec, generate_trajectory, trajectory_seeds
 
 CENTRE = (400.0, 0.0, 300.0)
@@ -95,3 +96,13 @@ def test_impossible_speed_for_the_box_is_a_clear_error() -> None:
     spec = TrajectorySpec(stage="xy", speed_mm_s=400, box_mm=(5, 5, 5), max_accel_mm_s2=500, seed=0)
     with pytest.raises(ValueError, match="lower the speed"):
         generate_trajectory(spec)
+
+
+def test_pose_at_moves_the_home_pose_by_the_path_and_keeps_its_orientation() -> None:
+    traj = generate_trajectory(TrajectorySpec(stage="xyz", speed_mm_s=50.0, seed=4))
+    home = Pose.from_position(np.array(CENTRE), (0.0, 1.0, 0.0, 0.0))
+    for t_s in (0.0, 7.3, traj.duration_s, traj.duration_s + 5.0):
+        pose = traj.pose_at(home, t_s)
+        assert np.allclose(pose.position, np.array(CENTRE) + traj.position_at(t_s))
+        assert pose.quat_wxyz == home.quat_wxyz
+    assert not np.allclose(traj.pose_at(home, 7.3).position, home.position)

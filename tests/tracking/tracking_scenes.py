@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import lru_cache, partial
 
 import cv2
 import numpy as np
 
 from mocks.world import StereoWorld, WorldConfig
-from protocol.pose import Pose
 from protocol.records import FrameMeta, StereoFrame
 from protocol.trajectory import STAGE_AXES, TrajectorySpec, generate_trajectory
 
@@ -84,10 +83,7 @@ def sequence(
     w = world(phantom)
     spec = TrajectorySpec(stage=stage, speed_mm_s=speed_mm_s, duration_s=duration_s, seed=seed)
     traj = generate_trajectory(spec)
-    home = w.home_pose
-
-    def pose_at(t_s: float) -> Pose:
-        return home.with_position(home.position + traj.position_at(t_s))
+    pose_at = partial(traj.pose_at, w.home_pose)
 
     frames, truth = [], []
     for i in range(round(duration_s * FPS)):
