@@ -28,6 +28,10 @@ def _invoke(*args: str):
     return CliRunner().invoke(app, list(args))
 
 
+def _track(source: Path, calib: Path, out: Path, *options: str):
+    return _invoke("track", str(source), "--calib", str(calib), "--out", str(out), *options)
+
+
 def test_stereo_match_writes_the_right_points(tmp_path: Path) -> None:
     left = texture((200, 320), seed=11)
     cv2.imwrite(str(tmp_path / "l.png"), left)
@@ -118,24 +122,16 @@ def test_track_on_a_rendered_sequence(tmp_path: Path) -> None:
         cv2.imwrite(str(folder / f"left_{k:05d}.png"), frame.left)
         cv2.imwrite(str(folder / f"right_{k:05d}.png"), frame.right)
     seq.world.calibration.save(tmp_path / "stereo.yaml")
-    res = _invoke(
-        "track",
-        str(folder),
-        "--calib",
-        str(tmp_path / "stereo.yaml"),
-        "--out",
-        str(tmp_path / "t.csv"),
-    )
+    res = _track(folder, tmp_path / "stereo.yaml", tmp_path / "t.csv")
     assert res.exit_code == 0, res.output
     rows = _rows(tmp_path / "t.csv")
     assert [int(r["frame"]) for r in rows] == list(range(10))
     tracked = np.array([[float(r[k]) for k in ("x_mm", "y_mm", "z_mm")] for r in rows])
     truth = seq.truth_cam_mm[:10]
     assert paper_error_mm(tracked, truth, seq.world.truth.T_robot_cam, seq.axes) < 0.5
-    res = _invoke(
-        "track", str(folder), "--calib", str(tmp_path / "stereo.yaml"),
-        "--out", str(tmp_path / "t2.csv"), "--trackable", "--grid", "2",
-    )  # fmt: skip
+    res = _track(
+        folder, tmp_path / "stereo.yaml", tmp_path / "t2.csv", "--trackable", "--grid", "2"
+    )
     assert res.exit_code == 0, res.output
     assert {r["n_points"] for r in _rows(tmp_path / "t2.csv")} == {"4"}
 
@@ -222,14 +218,7 @@ def test_track_reads_a_recording_run_folder(tmp_path: Path) -> None:
         for frame in seq.frames[:6]:
             rec.write_frame(frame)
     seq.world.calibration.save(tmp_path / "stereo.yaml")
-    res = _invoke(
-        "track",
-        str(run),
-        "--calib",
-        str(tmp_path / "stereo.yaml"),
-        "--out",
-        str(tmp_path / "t.csv"),
-    )
+    res = _track(run, tmp_path / "stereo.yaml", tmp_path / "t.csv")
     assert res.exit_code == 0, res.output
     rows = _rows(tmp_path / "t.csv")
     assert [float(r["t_s"]) for r in rows] == pytest.approx(
