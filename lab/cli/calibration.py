@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from lab.calibration.board import Board
-from lab.calibration.stereo import calibrate_stereo_images
+from lab.calibration.stereo import StereoCalibrationResult, calibrate_stereo_images
 from protocol.io import atomic_write_text
 
 
@@ -33,13 +33,18 @@ def calibrate_stereo(
     result.calibration.save(out)
     summary = out.with_name(f"{out.stem}_summary.md")
     atomic_write_text(summary, result.summary_markdown())
+    print_stereo_result(result, f"{out} ({summary.name})")
+
+
+def print_stereo_result(result: StereoCalibrationResult, written: str) -> None:
+    """The rejected views and the figures of a stereo calibration written to `written`."""
     for view in result.views:
         if not view.used:
             print(f"rejected {view.name}: {view.reason}")
     cal = result.calibration
     print(
         f"{result.n_used}/{len(result.views)} views, RMS {cal.rms_px:.4f} px, "
-        f"baseline {cal.baseline_mm:.4f} mm -> {out} ({summary.name})"
+        f"baseline {cal.baseline_mm:.4f} mm -> {written}"
     )
 
 

@@ -12,6 +12,7 @@ from typing import Annotated
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from lab.cli.calibration import print_stereo_result
 from lab.demo import run_demo
 from lab.experiment import run_plan
 from lab.rig import open_rig
@@ -73,14 +74,7 @@ def calibrate_stereo_robot(
     config = load_model(RigConfig, rig_path)
     with open_rig(config, _confirm) as rig, _bars() as bars:
         result = calibrate_stereo_rig(rig, out, views, progress=bars("stereo views"))
-    for view in result.views:
-        if not view.used:
-            print(f"rejected {view.name}: {view.reason}")
-    cal = result.calibration
-    print(
-        f"{result.n_used}/{len(result.views)} views, RMS {cal.rms_px:.4f} px, "
-        f"baseline {cal.baseline_mm:.4f} mm -> {out}"
-    )
+    print_stereo_result(result, str(out))
 
 
 def run(
