@@ -17,8 +17,11 @@ median. The script matches all of them in the segments mode of the epipolar matc
   the right image at its answer, against the same at its true disparity.
 
     .venv/bin/python benchmarks/stereo_motorcycle.py [--method sgm+filter] [--seeds 0-3]
+        [--backend cotracker3 --weights scaled_offline.pth [--device cuda] [--amp bf16]]
+        [--points all|samples]
 
-About 30 s with sgm+filter on 2 cores.
+About 20 s with sgm+filter on 2 cores. `--backend cotracker3` measures the learned matcher of the
+paper (offline model, left and right image as a two-frame video) on the seeds' samples.
 """
 
 from __future__ import annotations
@@ -30,8 +33,10 @@ import cv2
 import numpy as np
 from skimage import data as skdata
 
+from tracking.backends import make_stereo_matcher
 from tracking.classical import EpipolarMatcher
 from tracking.classical.segments import colour_segments, row_background_fill, segment_fill
+from tracking.interfaces import StereoMatcher
 
 SAMPLE_POINTS = 1500
 TARGET_WITHIN_1 = 0.93
@@ -139,33 +144,59 @@ def parse_seeds(text: str) -> list[int]:
     return [int(s) for s in text.split(",")]
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--method", default="sgm+filter", choices=["sgm", "filter", "sgm+filter"])
-    ap.add_argument("--seeds", default="0-3", type=parse_seeds)
-    args = ap.parse_args()
-
-    left, right, disp, textured = load_pair()
-    ys, xs = np.nonzero(textured)
-    truth = disp[ys, xs]
-    t0 = time.perf_counter()
-    matcher = EpipolarMatcher(
+def build_matcher(args: argparse.Namespace) -> StereoMatcher:
+    """The classical segments mode, or CoTracker3's offline model from `--weights`."""
+    if args.backend == "cotracker3":
+        options = {"weights": args.weights, "device": args.device, "amp": args.amp}
+        return make_stereo_matcher("cotracker3", **options)
+    return EpipolarMatcher(
         patch_radius=3, max_disparity_px=64, refine_lk=False, lr_tolerance_px=0.5,
         segments=True, method=args.method,
     )  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--backend", default="classical", choices=["classical", "cotracker3"])
+    ap.add_argument("--method", default="sgm+filter", choices=["sgm", "filter", "sgm+filter"])
+    ap.add_argument("--weights", help="cotracker3: scaled_offline.pth")
+    ap.add_argument("--device", default="auto", help="cotracker3: cpu, cuda or auto")
+    ap.add_argument("--amp", default=None, help="cotracker3: bf16 or fp16 autocast")
+    ap.add_argument("--seeds", default="0-3", type=parse_seeds)
+    ap.add_argument(
+        "--points",
+        default=None,
+        choices=["all", "samples"],
+        help="match every textured pixel, or only the seeds' samples (default: all for the "
+        "classical backend, samples for cotracker3)",
+    )
+    args = ap.parse_args()
+    every = (args.points or ("all" if args.backend == "classical" else "samples")) == "all"
+
+    left, right, disp, textured = load_pair()
+    ys_all, xs_all = np.nonzero(textured)
+    picks = {seed: sample_index(len(xs_all), seed) for seed in args.seeds}
+    index = np.arange(len(xs_all)) if every else np.unique(np.concatenate(list(picks.values())))
+    ys, xs = ys_all[index], xs_all[index]
+    truth = disp[ys, xs]
+    matcher = build_matcher(args)
+    t0 = time.perf_counter()
     res = matcher.match(left, right, np.column_stack([xs, ys]).astype(np.float64))
     match_s = time.perf_counter() - t0
     answer = xs - res.points_right_xy[:, 0]
     right_ = np.abs(answer - truth) <= 1.0
     n = len(xs)
-    print(f"segments mode, method {args.method}: {n} textured pixels matched in {match_s:.1f} s")
-    print(f"within 1 px: {right_.mean():.2%} of all ({n - right_.sum()} misses; "
-          f"{TARGET_WITHIN_1:.0%} allows {int((1 - TARGET_WITHIN_1) * n)})")  # fmt: skip
-    for seed in args.seeds:
-        pick = sample_index(n, seed)
-        print(f"  sample of seed {seed}: {right_[pick].mean():.2%} within 1 px")
+    allowed = n - int(np.ceil(TARGET_WITHIN_1 * n - 1e-9))
+    what = f"method {args.method}" if args.backend == "classical" else f"weights {args.weights}"
+    print(f"{args.backend} ({what}): {n} textured pixels matched in {match_s:.1f} s")
+    print(f"within 1 px: {right_.mean():.2%} of them ({n - right_.sum()} misses; "
+          f"{TARGET_WITHIN_1:.0%} allows {allowed})")  # fmt: skip
+    for seed, pick in picks.items():
+        where = np.searchsorted(index, pick)
+        print(f"  sample of seed {seed}: {right_[where].mean():.2%} within 1 px")
 
-    hidden = hidden_in_right(disp)[ys, xs]
+    hidden_map = hidden_in_right(disp)
+    hidden = hidden_map[ys, xs]
     off_image = (xs - truth) < 0
     near = near_depth_edge(disp)[ys, xs]
     visible = ~hidden & ~off_image
@@ -183,13 +214,14 @@ def main() -> None:
         print(f"{name:44s} {sel.sum():7d} {sel.mean():6.1%} {right_[sel].mean():6.1%} "
               f"{miss.sum():7d} {(miss & res.valid).sum():12d}")  # fmt: skip
 
-    visible_all = np.isfinite(disp) & ~hidden_in_right(disp)
+    visible_all = np.isfinite(disp) & ~hidden_map
+    fills = EpipolarMatcher()  # the fills' default parameters
     hy, hx = ys[hidden], xs[hidden]
     row_fill = row_background_fill(np.nan_to_num(disp), visible_all, hx, hy)
-    labels = colour_segments(left, matcher.segment_scale, matcher.segment_min_size)
+    labels = colour_segments(left, fills.segment_scale, fills.segment_min_size)
     plane_fill = segment_fill(
         np.nan_to_num(disp), visible_all, labels, hx, hy,
-        matcher.plane_tolerance_px, matcher.plane_min_support,
+        fills.plane_tolerance_px, fills.plane_min_support,
     )  # fmt: skip
     print("\nhidden points with the true disparities of every visible pixel (a fill's ceiling):")
     print(f"  row background fill:   {np.mean(np.abs(row_fill - truth[hidden]) <= 1):.1%} right")
