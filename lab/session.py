@@ -24,10 +24,15 @@ from lab.report.markdown import write_report
 from lab.rig import Rig
 from protocol.calibration import CameraToRobot
 from protocol.errors import ConfigError
-from protocol.io import atomic_write_text
 from protocol.poses import PoseSetSpec, make_pose_set
 
 log = logging.getLogger(__name__)
+
+
+def _board(rig: Rig) -> Board:
+    """The rig's calibration board, from its config."""
+    cfg = rig.config.board
+    return Board(cfg.cols, cfg.rows, cfg.square_mm)
 
 
 def calibrate_rig(
@@ -40,7 +45,7 @@ def calibrate_rig(
 ) -> CameraToRobot:
     """The 125-pose camera-to-robot routine around the rig's home; saves to `out_dir`."""
     spec = poses or PoseSetSpec(centre_mm=tuple(float(v) for v in rig.home.position_mm))  # type: ignore[arg-type]
-    board = Board(rig.config.board.cols, rig.config.board.rows, rig.config.board.square_mm)
+    board = _board(rig)
     rig.mount.mount("checkerboard")
     rig.robot.move_to(rig.home, speed_mm_s)
     rig.stereo.save(Path(out_dir) / "stereo.yaml")
@@ -66,7 +71,7 @@ def calibrate_stereo_rig(
             "board.centre_tool_mm: the robot-driven stereo calibration needs the board's centre "
             "in the flange frame (mm, measured to a few mm) to tilt the board in view"
         )
-    board = Board(rig.config.board.cols, rig.config.board.rows, rig.config.board.square_mm)
+    board = _board(rig)
     rig.mount.mount("checkerboard")
     rig.robot.move_to(rig.home, speed_mm_s)
     result = calibrate_stereo_with_robot(
@@ -74,8 +79,7 @@ def calibrate_stereo_rig(
         count=views, pivot_tool_mm=rig.board_centre_tool_mm, speed_mm_s=speed_mm_s,
         settle_s=settle_s, progress=progress,
     )  # fmt: skip
-    result.calibration.save(out)
-    atomic_write_text(out.with_name(f"{out.stem}_summary.md"), result.summary_markdown())
+    result.save(out)
     return result
 
 

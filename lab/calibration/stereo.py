@@ -14,6 +14,7 @@ import numpy as np
 from lab.calibration.board import Board, detect_pair
 from protocol.calibration import StereoCalibration
 from protocol.errors import ConfigError
+from protocol.io import atomic_write_text
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +54,14 @@ class StereoCalibrationResult:
     def n_used(self) -> int:
         """Number of views the final fit used."""
         return sum(v.used for v in self.views)
+
+    def save(self, path: Path) -> Path:
+        """Write the calibration to `path` and the summary beside it (STEM_summary.md); returns
+        the summary's path."""
+        self.calibration.save(path)
+        summary = path.with_name(f"{path.stem}_summary.md")
+        atomic_write_text(summary, self.summary_markdown())
+        return summary
 
     def summary_markdown(self) -> str:
         """A short Markdown summary: intrinsics, baseline, RMS and the per-view table."""

@@ -9,7 +9,6 @@ import typer
 
 from lab.calibration.board import Board
 from lab.calibration.stereo import StereoCalibrationResult, calibrate_stereo_images
-from protocol.io import atomic_write_text
 
 
 def calibrate_stereo(
@@ -30,9 +29,7 @@ def calibrate_stereo(
         progress=lambda i, n: print(f"\rdetecting {i}/{n}", end="", flush=True),
     )
     print()
-    result.calibration.save(out)
-    summary = out.with_name(f"{out.stem}_summary.md")
-    atomic_write_text(summary, result.summary_markdown())
+    summary = result.save(out)
     print_stereo_result(result, f"{out} ({summary.name})")
 
 
