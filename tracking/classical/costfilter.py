@@ -74,6 +74,15 @@ class GuidedFilter:
         return out[..., 0] if flat else out
 
 
+def truncated_maximum(
+    alpha: float = HOSNI_ALPHA,
+    tau_colour: float = HOSNI_TAU_COLOUR,
+    tau_gradient: float = HOSNI_TAU_GRADIENT,
+) -> float:
+    """The largest cost `colour_gradient_costs` gives (both terms at their truncation)."""
+    return (1.0 - alpha) * tau_colour + alpha * tau_gradient
+
+
 def gradient_x(grey: np.ndarray) -> np.ndarray:
     """Central-difference x-gradient of a 0..1 float image (as in Hosni's cost)."""
     return cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=1, scale=0.5, borderType=cv2.BORDER_REFLECT)
@@ -96,7 +105,7 @@ def colour_gradient_costs(
     gl = gradient_x(_grey(lf))
     gr = gradient_x(_grey(rf))
     h, w = gl.shape
-    worst = (1.0 - alpha) * tau_colour + alpha * tau_gradient
+    worst = truncated_maximum(alpha, tau_colour, tau_gradient)
     cost = np.full((h, w, n_disp), worst, np.float32)
     for k in range(n_disp):
         d = d_lo + k
@@ -133,7 +142,7 @@ def filtered_costs(
     `tracking.classical.dense.as_right_reference`), each filtered with its own view as the
     guide and scaled by the truncated maximum (0..1: a match off the image costs 1)."""
     cost = colour_gradient_costs(left, right, d_lo, n_disp)
-    worst = float((1.0 - HOSNI_ALPHA) * HOSNI_TAU_COLOUR + HOSNI_ALPHA * HOSNI_TAU_GRADIENT)
+    worst = truncated_maximum()
     cost_right = as_right_reference(cost, d_lo, outside_cost=worst)
     cost = _filter_slices(GuidedFilter(_unit(left), radius, eps), cost)
     cost_right = _filter_slices(GuidedFilter(_unit(right), radius, eps), cost_right)

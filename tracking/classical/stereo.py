@@ -174,13 +174,13 @@ class EpipolarMatcher:
         px = np.clip(np.rint(pts[:, 0]), 0, width - 1).astype(np.int64)
         py = np.clip(np.rint(pts[:, 1]), 0, height - 1).astype(np.int64)
         lo = int(max(np.floor(d_min.min()), 0))
-        n_disp = int(min(np.ceil(d_max.max()), width - 1)) - lo + 1
+        n_disp = max(int(min(np.ceil(d_max.max()), width - 1)) - lo + 1, 1)
         y0 = max(int(py.min()) - SEGMENT_CONTEXT_ROWS, 0)
         y1 = min(int(py.max()) + SEGMENT_CONTEXT_ROWS + 1, height)
         rows = slice(y0, y1)
-        self._check_dense_memory(y1 - y0, width, max(n_disp, 1))
+        self._check_dense_memory(y1 - y0, width, n_disp)
         disp_left, consistent = self._dense(
-            left[rows], right[rows], left8[rows], right8[rows], lo, max(n_disp, 1)
+            left[rows], right[rows], left8[rows], right8[rows], lo, n_disp
         )
         cy = py - y0
         disparity = disp_left[cy, px]
