@@ -13,6 +13,8 @@ median. The script matches all of them in the segments mode of the epipolar matc
 - ceilings for the hidden points: the two fills the matcher uses (row background, colour-segment
   plane) and an 8-direction colour-guided one, fed with the *true* disparities of the visible pixels, i.e. what they would give if
   everything visible were matched perfectly;
+- the points whose ground truth lies between the surfaces around them (blended across a depth
+  edge), which a matcher picking one surface cannot hit;
 - how well the visible misses match pixelwise: the median colour difference between a point and
   the right image at its answer, against the same at its true disparity.
 
@@ -44,6 +46,7 @@ EDGE_JUMP_PX = 1.5  # a depth edge: ground truth steps by more than this between
 NEAR_EDGE_PX = 3.0
 SUBSAMPLES = 4  # per pixel, when z-buffering the ground truth along a row
 RAY_PX = 60  # reach of the 8-direction fill
+BLEND_SPAN_PX = 4.0  # blended truth: the 5x5 neighbourhood's ground truth spans more than this
 
 
 def load_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -98,6 +101,18 @@ def near_depth_edge(disp: np.ndarray) -> np.ndarray:
     step[1:, :] |= np.abs(np.diff(d, axis=0)) > EDGE_JUMP_PX
     dist = cv2.distanceTransform((~step).astype(np.uint8), cv2.DIST_L2, 3)
     return dist <= NEAR_EDGE_PX
+
+
+def blended_truth(disp: np.ndarray) -> np.ndarray:
+    """Pixels whose ground truth is more than 1 px from both the nearest and the farthest ground
+    truth within 2 px, where those differ by more than BLEND_SPAN_PX: a value between two
+    surfaces, as averaging the truth across a depth edge gives."""
+    box = np.ones((5, 5), np.uint8)
+    d = disp.astype(np.float32)
+    nearest = cv2.dilate(np.nan_to_num(d, nan=-1e6), box)  # sentinels: no truth
+    farthest = cv2.erode(np.nan_to_num(d, nan=1e6), box)
+    between = (np.abs(d - nearest) > 1.0) & (np.abs(d - farthest) > 1.0)
+    return np.isfinite(d) & between & (nearest - farthest > BLEND_SPAN_PX)
 
 
 def eight_way_colour_fill(
@@ -213,6 +228,11 @@ def main() -> None:
         miss = sel & ~right_
         print(f"{name:44s} {sel.sum():7d} {sel.mean():6.1%} {right_[sel].mean():6.1%} "
               f"{miss.sum():7d} {(miss & res.valid).sum():12d}")  # fmt: skip
+
+    blended = blended_truth(disp)[ys, xs]
+    print(f"\nground truth between the surfaces around it: {blended.sum()} points "
+          f"({blended.mean():.1%}), {right_[blended].mean():.1%} right, "
+          f"{(blended & ~right_).sum()} misses ({(blended & hidden & ~right_).sum()} hidden)")  # fmt: skip
 
     visible_all = np.isfinite(disp) & ~hidden_map
     fills = EpipolarMatcher()  # the fills' default parameters

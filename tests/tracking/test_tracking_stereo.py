@@ -197,7 +197,8 @@ def test_motorcycle_filtered_costs_help_semi_global_matching(segment_figures) ->
     "its answers with SGM's (90.5-90.9 %) nor fronto-parallel adaptive-support windows at "
     "the points close the gap. benchmarks/stereo_motorcycle.py: even given the true "
     "disparities of every visible pixel, the occlusion fills get 62-67 % of the hidden points "
-    "right (the matcher 38.8 %), so the target leaves almost nothing else to miss",
+    "right (the matcher 38.8 %), and 1.8 % of the points have a truth blended between two "
+    "surfaces (24.5 % right), so the target leaves almost nothing else to miss",
 )
 def test_motorcycle_sparse_matcher_meets_the_requirement(segment_figures) -> None:
     f = segment_figures["sgm+filter"][0]
