@@ -1,6 +1,6 @@
 """The LK tracker on textures with known motion: sub-pixel accuracy, no drift thanks to the
 first-frame anchor, brightness changes, points leaving the image, sharp turns of fast motion,
-a hidden group found again, the group template standing in for lost patches, bad input."""
+a hidden group found again, bad input."""
 
 from __future__ import annotations
 
@@ -119,25 +119,6 @@ def test_a_hidden_group_turns_invisible_and_is_found_again() -> None:
         (res,) = tracker.update(_noisy(shifted(base, dx, dy), rng))
         assert res.visible.all()
         assert np.abs(res.points_xy - (GRID + np.array([dx, dy]))).max() < 0.25
-
-
-def test_the_group_template_holds_the_points_when_no_patch_is_found() -> None:
-    """Patches that never match (as heavy motion blur leaves them): the group's own template
-    places the points, at a lower score. Once the group is hidden, the template alone does not
-    bring it back (a patch has to)."""
-    base = texture((700, 900), seed=9)
-    rng = np.random.default_rng(3)
-    tracker = LKTracker(min_anchor_score=1.01)
-    tracker.initialize(_noisy(base, rng), GRID)
-    for dx, dy, seen in [(30, 0, True), (60, 8, True), (90, 16, False), (120, 24, None)]:
-        image = _noisy(shifted(base, dx, dy), rng)
-        if seen is False:
-            image[:] = 0
-        (res,) = tracker.update(image)
-        assert res.visible.all() == bool(seen) and res.visible.any() == bool(seen)
-        if seen:
-            assert np.abs(res.points_xy - (GRID + np.array([dx, dy]))).max() < 0.1
-            assert np.all(res.score < 0.5)
 
 
 def test_bad_input_is_a_clear_error() -> None:

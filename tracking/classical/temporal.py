@@ -85,11 +85,8 @@ class LKTracker:
     re-seeded where the model puts them. With `anchor`, each point is re-found by its
     first-frame patch (ZNCC) near its estimate, so the track is tied to the first frame and does
     not drift; a point is visible where its patch is found, or where LK holds it with the group
-    while some point's patch is found. Where no patch is found but the group's template is, and
-    the group was seen the frame before (motion blur defeats the full-resolution patches first),
-    the points are visible where the group model puts them; re-finding a lost group takes a
-    patch. Where neither is (hidden, or a wrong place on repeated texture), the
-    group coasts on its damped velocity and the search widens to
+    while some point's patch is found. Where none is (hidden, or a wrong place on repeated
+    texture), the group coasts on its damped velocity and the search widens to
     `group_max_search_px` until its patches are found again.
     """
 
@@ -161,12 +158,6 @@ class LKTracker:
             new, anchored, looked = self._anchor(grey, new, consistent)
             score = np.where(anchored & seeded, 0.5, score)
             ok = anchored | (consistent & (~looked | np.any(anchored)))
-            if found is not None and not np.any(anchored) and group.misses == 0:
-                # blur can defeat every full-resolution patch while the group's half-resolution
-                # template is still found near its tracked place: the group model places them
-                new = group.predict(centre)
-                score = np.full(len(new), 0.25)
-                ok = np.ones(len(new), dtype=bool)
         else:
             ok = consistent
         h, w = grey.shape[:2]
