@@ -1,6 +1,6 @@
 """The LK tracker on textures with known motion: sub-pixel accuracy, no drift thanks to the
 first-frame anchor, brightness changes, points leaving the image, sharp turns of fast motion,
-a hidden group found again, bad input."""
+a hidden group found again, and only by several of its patches, bad input."""
 
 from __future__ import annotations
 
@@ -119,6 +119,26 @@ def test_a_hidden_group_turns_invisible_and_is_found_again() -> None:
         (res,) = tracker.update(_noisy(shifted(base, dx, dy), rng))
         assert res.visible.all()
         assert np.abs(res.points_xy - (GRID + np.array([dx, dy]))).max() < 0.25
+
+
+def test_a_lost_group_needs_several_of_its_patches_to_be_taken_back() -> None:
+    """One point's patch seen again after a loss (a wide search finds such lone matches in wrong
+    places too) does not end the coast; most of the group seen again does."""
+    base = texture((700, 900), seed=9)
+    rng = np.random.default_rng(5)
+    tracker = LKTracker()
+    tracker.initialize(_noisy(base, rng), GRID)
+    for _ in range(2):
+        (res,) = tracker.update(np.zeros_like(base))
+        assert not res.visible.any()
+    lone = np.zeros_like(base)
+    x, y = GRID[4].astype(int)
+    lone[y - 40 : y + 40, x - 40 : x + 40] = _noisy(base, rng)[y - 40 : y + 40, x - 40 : x + 40]
+    (res,) = tracker.update(lone)
+    assert not res.visible.any()
+    (res,) = tracker.update(_noisy(shifted(base, 10, 0), rng))
+    assert res.visible.all()
+    assert np.abs(res.points_xy - (GRID + np.array([10, 0]))).max() < 0.25
 
 
 def test_bad_input_is_a_clear_error() -> None:

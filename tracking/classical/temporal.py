@@ -18,6 +18,12 @@ _SCALE_GAIN = 0.5  # share of the fitted scale change taken each frame
 _SCALE_STEP = 0.02  # largest scale change a frame
 _SCALE_RANGE = (0.6, 1.6)  # the group's image scale relative to the first frame
 _COAST_DAMPING = 0.5  # velocity kept a frame while the group is not seen
+_REFIND_SHARE = 0.4  # share of the points whose patches must be found to end a coast
+
+
+def _refind_count(n_points: int) -> int:
+    """Patches that must be found to take a lost group back (at least 2 where there are)."""
+    return min(n_points, max(2, int(np.ceil(_REFIND_SHARE * n_points))))
 
 
 @dataclass
@@ -87,7 +93,8 @@ class LKTracker:
     not drift; a point is visible where its patch is found, or where LK holds it with the group
     while some point's patch is found. Where none is (hidden, or a wrong place on repeated
     texture), the group coasts on its damped velocity and the search widens to
-    `group_max_search_px` until its patches are found again.
+    `group_max_search_px` until its patches are found again: 40 % of them and at least two, since
+    the wide search also finds lone matches in wrong places.
     """
 
     win_size: int = 21
@@ -158,6 +165,9 @@ class LKTracker:
             new, anchored, looked = self._anchor(grey, new, consistent)
             score = np.where(anchored & seeded, 0.5, score)
             ok = anchored | (consistent & (~looked | np.any(anchored)))
+            seen = np.count_nonzero(anchored | (consistent & ~looked))
+            if group.misses and seen < _refind_count(len(new)):
+                ok[:] = False  # a lost group's wide search needs several patches to agree
         else:
             ok = consistent
         h, w = grey.shape[:2]
