@@ -20,41 +20,39 @@ from pathlib import Path
 
 import numpy as np
 
-from lab.mock_rig import MOCK_CAPTURE_LATENCY_S
+from lab.mock_rig import MOCK_CAPTURE_LATENCY_S, WorldMount
 from lab.recording.reader import RunReader
-from lab.recording.replay import ReplayRobotFeedback, build_tracker, query_points, run_geometry
-from mocks.world import CheckerboardSpec, StereoWorld, WorldConfig
+from lab.recording.replay import (
+    ReplayRobotFeedback,
+    build_tracker,
+    query_points,
+    run_geometry,
+    run_mask_window,
+)
+from mocks.world import StereoWorld
 from protocol.records import StereoFrame
+from protocol.rig import RigConfig
 from tracking.masking import mask_frame
 
 
 def world_of(reader: RunReader) -> StereoWorld:
-    """The simulated scene the run was rendered from (phantom, seed and board of its config)."""
-    config = reader.manifest.config or {}
-    notes = reader.manifest.notes or {}
-    board = {k: v for k, v in config.get("board", {}).items() if k != "centre_tool_mm"}
-    return StereoWorld(
-        WorldConfig(
-            phantom=notes["run_spec"]["phantom"],
-            seed=int(config.get("mock_seed", 0)),
-            checkerboard=CheckerboardSpec(**board),
-        )
-    )
+    """The simulated scene the run was rendered from (its rig's seed and board, its phantom)."""
+    mount = WorldMount.for_rig(RigConfig.model_validate(reader.manifest.config or {}))
+    return mount.world(reader.manifest.notes["run_spec"]["phantom"])
 
 
-def track_shifted(reader: RunReader, world: StereoWorld, offset_s: float) -> dict[str, float]:
+def track_shifted(
+    reader: RunReader, world: StereoWorld, robot: ReplayRobotFeedback, offset_s: float
+) -> dict[str, float]:
     """Render every logged pair at its exposure time + offset_s, track them, and score them."""
-    robot = ReplayRobotFeedback(reader.run_dir)
-    notes = reader.manifest.notes or {}
-    window = notes.get("mask_window_px")
-    window = tuple(window) if window else None
+    window = run_mask_window(reader)
     tracker = build_tracker("classical", run_geometry(reader))
     samples, truth = [], []
     for i, (meta, _, _) in enumerate(reader.frame_index()):
         t_exp = meta.t_left_s - MOCK_CAPTURE_LATENCY_S + offset_s
         t_right = meta.t_right_s - MOCK_CAPTURE_LATENCY_S + offset_s
         left, right = world.render(robot.actual_pose_at, t_exp, t_right)
-        frame = mask_frame(StereoFrame(left, right, meta), window)  # type: ignore[arg-type]
+        frame = mask_frame(StereoFrame(left, right, meta), window)
         if i == 0:
             samples.append(tracker.initialize(frame, query_points(reader, left.shape)))
         else:
@@ -79,9 +77,10 @@ def main() -> None:
     args = ap.parse_args()
     reader = RunReader(args.run_dir)
     world = world_of(reader)
+    robot = ReplayRobotFeedback(args.run_dir)
     print(f"{args.run_dir.name}: live {len(reader.tracks())} samples")
     for offset_ms in (float(v) for v in args.offsets_ms.split(",")):
-        r = track_shifted(reader, world, offset_ms / 1e3)
+        r = track_shifted(reader, world, robot, offset_ms / 1e3)
         print(f"  exposures {offset_ms:+5.2f} ms: mean {r['mean_mm']:.2f} mm, "
               f"{r['over_1mm']:.0f} of {r['frames']:.0f} frames over 1 mm, "
               f"{r['no_position']:.0f} without a position", flush=True)  # fmt: skip

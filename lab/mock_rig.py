@@ -51,6 +51,12 @@ class WorldMount:
     current: str = "tissue"
     _worlds: dict[str, StereoWorld] = field(default_factory=dict)
 
+    @classmethod
+    def for_rig(cls, config: RigConfig) -> WorldMount:
+        """The mount of the mock rig `config` describes (its seed and checkerboard)."""
+        board = CheckerboardSpec(**config.board.model_dump(exclude={"centre_tool_mm"}))
+        return cls(config.mock_seed, board)
+
     def world(self, phantom: str | None = None) -> StereoWorld:
         """The world showing `phantom` (default: the mounted one)."""
         name = phantom or self.current
@@ -118,10 +124,7 @@ def build_mock_rig(config: RigConfig) -> Rig:
     sys.setswitchinterval(_SWITCH_INTERVAL_S)
     stack.callback(sys.setswitchinterval, previous_interval)
     try:
-        mount = WorldMount(
-            config.mock_seed,
-            CheckerboardSpec(**config.board.model_dump(exclude={"centre_tool_mm"})),
-        )
+        mount = WorldMount.for_rig(config)
         world = mount.world()
         robot, controller = _mock_robot(config, stack)
         robot.connect()

@@ -27,6 +27,7 @@ from protocol.pose import Pose
 from protocol.records import RobotSample, StereoFrame, TrackSample
 from tracking.backends import BackendUnavailableError, make_point_tracker, make_stereo_matcher
 from tracking.geometry import StereoGeometry
+from tracking.masking import mask_frame
 from tracking.queries import centre_template, grid_points
 from tracking.tracker3d import Tracker3D
 
@@ -122,6 +123,12 @@ def query_points(reader: RunReader, image_shape: tuple[int, ...]) -> np.ndarray:
     return grid_points(template, int(tracking.get("grid_size", 3)))
 
 
+def run_mask_window(reader: RunReader) -> tuple[int, int] | None:
+    """The virtual mask window (width, height) the run was tracked behind, None if unmasked."""
+    window = reader.manifest.notes.get("mask_window_px")
+    return (int(window[0]), int(window[1])) if window else None
+
+
 def run_geometry(reader: RunReader) -> StereoGeometry | None:
     """The stereo geometry of the calibration the run was recorded with."""
     if reader.manifest.calibration is None:
@@ -135,11 +142,13 @@ def retrack(
     out_dir: str | os.PathLike[str],
     make_tracker: TrackerFactory = build_tracker,
 ) -> list[TrackSample]:
-    """Re-track a recorded run offline with `backend`; writes OUT/tracks.jsonl and OUT/retrack.json."""
+    """Re-track a recorded run offline with `backend`, behind the virtual mask it was tracked
+    behind live; writes OUT/tracks.jsonl and OUT/retrack.json."""
     reader = RunReader(run_dir)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tracker = make_tracker(backend, run_geometry(reader))
+    window = run_mask_window(reader)
     camera = ReplayStereoCamera(run_dir)
     samples: list[TrackSample] = []
     t0 = time.perf_counter()
@@ -147,7 +156,7 @@ def retrack(
         try:
             while True:
                 try:
-                    frame = camera.read()
+                    frame = mask_frame(camera.read(), window)
                 except StreamEndedError:
                     break
                 if camera.stats().pairs == 1:

@@ -130,3 +130,40 @@ def test_replay_cli_refuses_a_run_without_calibration(tmp_path, xyz_trajectory):
     )
     assert isinstance(result.exception, ConfigError)
     assert "no stereo calibration" in str(result.exception)
+
+
+class _FrameKeeper:
+    """A 3D tracker stand-in that keeps the frames it is given."""
+
+    def __init__(self) -> None:
+        self.inner = BlobTracker3D()
+        self.frames: list = []
+
+    def initialize(self, frame, points_xy=None):
+        self.frames.append(frame)
+        return self.inner.initialize(frame, points_xy)
+
+    def update(self, frame):
+        self.frames.append(frame)
+        return self.inner.update(frame)
+
+    def flush(self):
+        return self.inner.flush()
+
+
+def test_replay_tracks_behind_the_mask_the_run_was_tracked_behind(tmp_path, xyz_trajectory):
+    cam = MockStereoCamera(BlobRenderer(), TrajectoryPoseSource(xyz_trajectory), simulated=True)
+    live = list(iter_frames(cam, count=5))
+    h, w = live[0].left.shape[:2]
+    window = (w // 2, h // 2)
+    with Recorder(tmp_path / "run", fps=30, notes={"mask_window_px": list(window)}) as rec:
+        for f in live:
+            rec.write_frame(f)
+    keeper = _FrameKeeper()
+    retrack(tmp_path / "run", "blob", tmp_path / "out", lambda _b, _g: keeper)
+    assert len(keeper.frames) == 5
+    x0, y0 = (w - window[0]) // 2, (h - window[1]) // 2
+    for seen, recorded in zip(keeper.frames, RunReader(tmp_path / "run").frames(), strict=True):
+        inside = (slice(y0, y0 + window[1]), slice(x0, x0 + window[0]))
+        assert np.array_equal(seen.left[inside], recorded.left[inside])
+        assert not seen.left[:y0].any() and not seen.right[:, :x0].any()
