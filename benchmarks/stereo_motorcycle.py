@@ -15,6 +15,9 @@ median. The script matches all of them in the segments mode of the epipolar matc
   everything visible were matched perfectly;
 - the points whose ground truth lies between the surfaces around them (blended across a depth
   edge), which a matcher picking one surface cannot hit;
+- (classical backend) the hidden points split by whether the matcher's own right-view map shows
+  them as hidden (a strip of the left view it leaves uncovered), with the matcher, a fill from the
+  right view's background and the truth-fed row fill on each part;
 - how well the visible misses match pixelwise: the median colour difference between a point and
   the right image at its answer, against the same at its true disparity.
 
@@ -22,7 +25,7 @@ median. The script matches all of them in the segments mode of the epipolar matc
         [--backend cotracker3 --weights scaled_offline.pth [--device cuda] [--amp bf16]]
         [--points all|samples]
 
-About 20 s with sgm+filter on 2 cores. `--backend cotracker3` measures the learned matcher of the
+About 30 s with sgm+filter on 2 cores. `--backend cotracker3` measures the learned matcher of the
 paper (offline model, left and right image as a two-frame video) on the seeds' samples.
 """
 
@@ -47,6 +50,7 @@ NEAR_EDGE_PX = 3.0
 SUBSAMPLES = 4  # per pixel, when z-buffering the ground truth along a row
 RAY_PX = 60  # reach of the 8-direction fill
 BLEND_SPAN_PX = 4.0  # blended truth: the 5x5 neighbourhood's ground truth spans more than this
+GAP_JUMP_PX, GAP_MARGIN_PX = 1.0, 0.5  # right-view coverage of the left view
 
 
 def load_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -115,6 +119,38 @@ def blended_truth(disp: np.ndarray) -> np.ndarray:
     return np.isfinite(d) & between & (nearest - farthest > BLEND_SPAN_PX)
 
 
+def right_view_gaps(disp_right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Left pixels that the right view's disparity map leaves uncovered, and the background
+    disparity there. Each right pixel x projects to left x + d; between two neighbours whose
+    disparities differ by at most GAP_JUMP_PX the surface covers the left pixels between their
+    projections (widened by GAP_MARGIN_PX). Where the disparity rises by more than that (a
+    nearer surface starts), the left pixels between the two projections that nothing covers
+    are the strip the right camera cannot see; they take the disparity of the farther side."""
+    h, w = disp_right.shape
+    uncovered = np.zeros((h, w), dtype=bool)
+    background = np.full((h, w), np.nan, np.float32)
+    for y in range(h):
+        d = disp_right[y]
+        x_left = np.arange(w) + d
+        step = np.diff(d)
+        smooth = np.abs(step) <= GAP_JUMP_PX
+        lo = np.clip(np.ceil(x_left[:-1][smooth] - GAP_MARGIN_PX), 0, w).astype(np.int64)
+        hi = np.clip(np.floor(x_left[1:][smooth] + GAP_MARGIN_PX) + 1, 0, w).astype(np.int64)
+        depth = np.zeros(w + 1, np.int64)
+        np.add.at(depth, lo, 1)
+        np.add.at(depth, hi, -1)
+        covered = np.cumsum(depth)[:w] > 0
+        for x in np.flatnonzero(step > GAP_JUMP_PX):
+            a = max(int(np.ceil(x_left[x] + GAP_MARGIN_PX)), 0)
+            b = min(int(np.floor(x_left[x + 1] - GAP_MARGIN_PX)), w - 1)
+            if b < a:
+                continue
+            seg = slice(a, b + 1)
+            background[y, seg] = np.fmin(background[y, seg], d[x])
+            uncovered[y, seg] = ~covered[seg]
+    return uncovered, background
+
+
 def eight_way_colour_fill(
     image: np.ndarray, disparity: np.ndarray, known: np.ndarray, xs: np.ndarray, ys: np.ndarray
 ) -> np.ndarray:
@@ -168,6 +204,39 @@ def build_matcher(args: argparse.Namespace) -> StereoMatcher:
         patch_radius=3, max_disparity_px=64, refine_lk=False, lr_tolerance_px=0.5,
         segments=True, method=args.method,
     )  # fmt: skip
+
+
+def hidden_gaps(
+    matcher: EpipolarMatcher,
+    left: np.ndarray,
+    right: np.ndarray,
+    disp: np.ndarray,
+    hidden_map: np.ndarray,
+    xs: np.ndarray,
+    ys: np.ndarray,
+    right_: np.ndarray,
+) -> None:
+    """Print which hidden points the right view's own map shows as hidden (`right_view_gaps`),
+    how the matcher, the right view's background and the truth-fed row fill do on them, and the
+    same for the hidden points it covers (where both views' maps are wrong alike)."""
+    _, disp_right = matcher.dense_maps(left, right, 0, int(matcher.max_disparity_px) + 1)
+    uncovered, background = right_view_gaps(disp_right)
+    hy, hx = np.nonzero(hidden_map)
+    visible_all = np.isfinite(disp) & ~hidden_map
+    ceiling = row_background_fill(np.nan_to_num(disp), visible_all, hx, hy)
+    ceiling_map = np.full(disp.shape, np.nan)
+    ceiling_map[hy, hx] = ceiling
+    hidden = hidden_map[ys, xs]
+    gap = uncovered[ys, xs]
+    truth = disp[ys, xs]
+    print(f"\nleft pixels the right view's map leaves uncovered: {gap.sum()} textured points, "
+          f"{(gap & hidden).sum()} of them hidden")  # fmt: skip
+    for name, sel in (("uncovered", hidden & gap), ("covered", hidden & ~gap)):
+        fill_ok = np.abs(background[ys, xs] - truth) <= 1
+        ceil_ok = np.abs(ceiling_map[ys, xs] - truth) <= 1
+        print(f"  hidden, {name:9s} {sel.sum():6d}: the matcher {right_[sel].mean():.1%}, "
+              f"the right view's background {fill_ok[sel].mean():.1%}, "
+              f"row fill with the truth {ceil_ok[sel].mean():.1%} right")  # fmt: skip
 
 
 def main() -> None:
@@ -249,6 +318,8 @@ def main() -> None:
     eight_way = eight_way_colour_fill(left, np.nan_to_num(disp), visible_all, hx, hy)
     print(f"  8 directions, by colour: {np.mean(np.abs(eight_way - truth[hidden]) <= 1):.1%} right")
     print(f"  the matcher:           {right_[hidden].mean():.1%} right")
+    if args.backend == "classical":
+        hidden_gaps(matcher, left, right, disp, hidden_map, xs, ys, right_)
 
     miss = visible & ~right_
     at_answer = colour_difference(left, right, xs[miss], ys[miss], answer[miss])

@@ -168,8 +168,6 @@ class EpipolarMatcher:
         left8, right8, left32, right32 = images
         if not np.all(np.isfinite(d_max)):
             raise ValueError("the segments mode needs a finite max_disparity_px")
-        if self.method not in DENSE_METHODS:
-            raise ValueError(f"method must be one of {list(DENSE_METHODS)}, got {self.method!r}")
         height, width = left8.shape
         px = np.clip(np.rint(pts[:, 0]), 0, width - 1).astype(np.int64)
         py = np.clip(np.rint(pts[:, 1]), 0, height - 1).astype(np.int64)
@@ -179,9 +177,8 @@ class EpipolarMatcher:
         y1 = min(int(py.max()) + SEGMENT_CONTEXT_ROWS + 1, height)
         rows = slice(y0, y1)
         self._check_dense_memory(y1 - y0, width, n_disp)
-        disp_left, consistent = self._dense(
-            left[rows], right[rows], left8[rows], right8[rows], lo, n_disp
-        )
+        disp_left, disp_right = self.dense_maps(left[rows], right[rows], lo, n_disp)
+        consistent = left_right_consistent(disp_left, disp_right, self.lr_tolerance_px)
         cy = py - y0
         disparity = disp_left[cy, px]
         ok = consistent[cy, px]
@@ -213,27 +210,20 @@ class EpipolarMatcher:
                 "lower max_disparity_px, match points from fewer rows per call, or raise the limit"
             )
 
-    def _dense(
-        self,
-        left: np.ndarray,
-        right: np.ndarray,
-        left8: np.ndarray,
-        right8: np.ndarray,
-        d_lo: int,
-        n_disp: int,
+    def dense_maps(
+        self, left: np.ndarray, right: np.ndarray, d_lo: int, n_disp: int
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Left disparity map of a crop and its left-right consistent pixels, by `method`."""
+        """Left-view and right-view disparity maps of a rectified pair (or a crop of its rows) at
+        disparities d_lo .. d_lo + n_disp - 1, by `method`: the dense core of segments mode."""
+        if self.method not in DENSE_METHODS:
+            raise ValueError(f"method must be one of {list(DENSE_METHODS)}, got {self.method!r}")
         if self.method == "filter":
-            disp_left, disp_right = filtered_disparities(left, right, d_lo, n_disp)
-        else:
-            extra = (
-                filtered_costs(left, right, d_lo, n_disp) if self.method == "sgm+filter" else None
-            )
-            disp_left, disp_right = dense_disparities(
-                left, right, left8, right8, d_lo, n_disp, DENSE_P1, DENSE_P2, self.p2_gamma,
-                extra_costs=extra,
-            )  # fmt: skip
-        return disp_left, left_right_consistent(disp_left, disp_right, self.lr_tolerance_px)
+            return filtered_disparities(left, right, d_lo, n_disp)
+        extra = filtered_costs(left, right, d_lo, n_disp) if self.method == "sgm+filter" else None
+        return dense_disparities(
+            left, right, to_grey(left), to_grey(right), d_lo, n_disp, DENSE_P1, DENSE_P2,
+            self.p2_gamma, extra_costs=extra,
+        )  # fmt: skip
 
     def _fill(
         self,
