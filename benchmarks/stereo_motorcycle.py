@@ -11,8 +11,9 @@ median. The script matches all of them in the segments mode of the epipolar matc
   matched off the right image, visible within 3 px of a depth edge, visible farther away; with
   how many of each passed the left-right check (`valid`) while wrong;
 - ceilings for the hidden points: the two fills the matcher uses (row background, colour-segment
-  plane) and an 8-direction colour-guided one, fed with the *true* disparities of the visible pixels, i.e. what they would give if
-  everything visible were matched perfectly;
+  plane) and an 8-direction colour-guided one, fed with the *true* disparities of the visible
+  pixels, i.e. what they would give if everything visible were matched perfectly; and the same
+  colour-segment planes as the answer for every point (a ceiling for segment-plane stereo);
 - the points whose ground truth lies between the surfaces around them (blended across a depth
   edge), which a matcher picking one surface cannot hit;
 - (classical backend) the hidden points split by whether the matcher's own right-view map shows
@@ -318,6 +319,13 @@ def main() -> None:
     eight_way = eight_way_colour_fill(left, np.nan_to_num(disp), visible_all, hx, hy)
     print(f"  8 directions, by colour: {np.mean(np.abs(eight_way - truth[hidden]) <= 1):.1%} right")
     print(f"  the matcher:           {right_[hidden].mean():.1%} right")
+    every_plane = segment_fill(
+        np.nan_to_num(disp), visible_all, labels, xs, ys,
+        fills.plane_tolerance_px, fills.plane_min_support,
+    )  # fmt: skip
+    print("every point from its colour segment's plane, fitted to the true disparities of the "
+          f"visible pixels: {np.mean(np.abs(every_plane - truth) <= 1):.1%} right "
+          f"(hidden {np.mean(np.abs(every_plane - truth)[hidden] <= 1):.1%})")  # fmt: skip
     if args.backend == "classical":
         hidden_gaps(matcher, left, right, disp, hidden_map, xs, ys, right_)
 
