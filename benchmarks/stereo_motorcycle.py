@@ -232,9 +232,9 @@ def hidden_gaps(
     truth = disp[ys, xs]
     print(f"\nleft pixels the right view's map leaves uncovered: {gap.sum()} textured points, "
           f"{(gap & hidden).sum()} of them hidden")  # fmt: skip
+    fill_ok = np.abs(background[ys, xs] - truth) <= 1
+    ceil_ok = np.abs(ceiling_map[ys, xs] - truth) <= 1
     for name, sel in (("uncovered", hidden & gap), ("covered", hidden & ~gap)):
-        fill_ok = np.abs(background[ys, xs] - truth) <= 1
-        ceil_ok = np.abs(ceiling_map[ys, xs] - truth) <= 1
         print(f"  hidden, {name:9s} {sel.sum():6d}: the matcher {right_[sel].mean():.1%}, "
               f"the right view's background {fill_ok[sel].mean():.1%}, "
               f"row fill with the truth {ceil_ok[sel].mean():.1%} right")  # fmt: skip
@@ -326,7 +326,7 @@ def main() -> None:
     print("every point from its colour segment's plane, fitted to the true disparities of the "
           f"visible pixels: {np.mean(np.abs(every_plane - truth) <= 1):.1%} right "
           f"(hidden {np.mean(np.abs(every_plane - truth)[hidden] <= 1):.1%})")  # fmt: skip
-    if args.backend == "classical":
+    if isinstance(matcher, EpipolarMatcher):
         hidden_gaps(matcher, left, right, disp, hidden_map, xs, ys, right_)
 
     miss = visible & ~right_
