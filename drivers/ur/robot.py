@@ -4,12 +4,18 @@ ur_rtde's constructors block without a timeout and hold the GIL, so `connect()` 
 that the controller answers on its ports within `connect_timeout_s`. Streaming sends one servoL
 per controller cycle and, between sends, polls the RTDE receive interface so that every new
 data package gets a host time.monotonic() stamp close to its arrival.
+
+`stop()` may be called from any thread (the runner stops the arm while `follow()` streams on a
+worker thread): it flags the stream, which sends no further setpoint and ends aborted within a
+control cycle. Every call into the ur_rtde control interface holds one lock, so `stop()` and the
+stream never drive it at the same time.
 """
 
 from __future__ import annotations
 
 import logging
 import socket
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -47,6 +53,7 @@ _EMERGENCY_STOP_BIT = 1 << 7
 _RUNTIME_PLAYING = 2
 _ROBOT_MODE_RUNNING = 7
 _POLL_S = 0.0003
+STOP_REASON = "stopped by the operator/runner: stop() was called during the stream"
 
 
 def _check_reachable(host: str, ports: tuple[int, ...], timeout_s: float) -> None:
@@ -63,16 +70,18 @@ def _check_reachable(host: str, ports: tuple[int, ...], timeout_s: float) -> Non
 class _AbortError(Exception):
     """Internal: end the stream with this reason."""
 
-    def __init__(self, reason: str, link_lost: bool = False):
+    def __init__(self, reason: str, link_lost: bool = False, requested: bool = False):
         super().__init__(reason)
         self.reason = reason
         self.link_lost = link_lost
+        self.requested = requested
 
 
 class URRobot:
     """A UR arm driven through ur_rtde: move_to (moveL), follow (servoL stream), stop.
 
     Satisfies drivers.robot.Robot; every target, path and setpoint passes drivers.safety.MotionGuard.
+    `stop()` is safe to call from another thread while `follow()` or `move_to()` runs.
     """
 
     def __init__(
@@ -93,6 +102,10 @@ class URRobot:
         self._rcv: Any = None
         self._ctl: Any = None
         self._servoing = False
+        # held around every call into the control interface (re-entrant: stop() checks state)
+        self._ctl_lock = threading.RLock()
+        # set by stop(); the stream checks it before each setpoint and between them
+        self._stop_requested = threading.Event()
 
     @property
     def limits(self) -> SafetyLimits:
@@ -129,19 +142,21 @@ class URRobot:
         try:
             if not self._problems():
                 self.stop()
-                self._ctl.stopScript()
+                with self._ctl_lock:
+                    self._ctl.stopScript()
         finally:
             self._disconnect()
 
     def _disconnect(self) -> None:
-        for iface in (self._ctl, self._rcv):
-            if iface is not None:
-                try:
-                    iface.disconnect()
-                except RuntimeError as err:
-                    log.warning("ur_rtde disconnect: %s", err)
-        self._ctl = self._rcv = None
-        self._servoing = False
+        with self._ctl_lock:
+            for iface in (self._ctl, self._rcv):
+                if iface is not None:
+                    try:
+                        iface.disconnect()
+                    except RuntimeError as err:
+                        log.warning("ur_rtde disconnect: %s", err)
+            self._ctl = self._rcv = None
+            self._servoing = False
 
     def __enter__(self) -> URRobot:
         self.connect()
@@ -161,7 +176,9 @@ class URRobot:
         """Why the arm may not move now, from the latest RTDE package (empty when it may)."""
         rcv, ctl = self._require()
         out = []
-        if not (rcv.isConnected() and ctl.isConnected()):
+        with self._ctl_lock:
+            ctl_connected = bool(ctl.isConnected())
+        if not (rcv.isConnected() and ctl_connected):
             out.append("lost the RTDE connection to the controller")
         bits = int(rcv.getSafetyStatusBits())
         if bits & _PROTECTIVE_STOP_BIT:
@@ -218,21 +235,28 @@ class URRobot:
                 f"acceleration {accel} mm/s^2 is outside 0..{self.limits.max_accel_mm_s2} mm/s^2"
             )
         self._raise_if_not_ready()
-        if not ctl.moveL(pose_to_ur(pose), speed_mm_s / 1000.0, accel / 1000.0):
+        with self._ctl_lock:  # a blocking moveL: a stop() from another thread waits for it
+            reached = ctl.moveL(pose_to_ur(pose), speed_mm_s / 1000.0, accel / 1000.0)
+        if not reached:
             reason = "; ".join(self._problems()) or "the controller did not complete moveL"
             raise RobotError(f"moveL to {pose.position_mm} failed: {reason}")
 
     def stop(self) -> None:
-        """Bring the arm to rest (servoStop while streaming, else stopL); no-op when faulted."""
+        """Bring the arm to rest (servoStop while streaming, else stopL); no-op when faulted.
+
+        Safe from any thread: a stream in progress sends no further setpoint and ends aborted.
+        """
         _, ctl = self._require()
-        servoing, self._servoing = self._servoing, False
-        if self._problems():
-            return
-        decel_m_s2 = self.stop_decel_mm_s2 / 1000.0
-        if servoing:
-            ctl.servoStop(decel_m_s2)
-        else:
-            ctl.stopL(decel_m_s2)
+        self._stop_requested.set()  # before the lock: the stream checks it under the lock
+        with self._ctl_lock:
+            servoing, self._servoing = self._servoing, False
+            if self._problems():
+                return
+            decel_m_s2 = self.stop_decel_mm_s2 / 1000.0
+            if servoing:
+                ctl.servoStop(decel_m_s2)
+            else:
+                ctl.stopL(decel_m_s2)
 
     def follow(
         self, trajectory: Trajectory, on_sample: Callable[[RobotSample], None] | None = None
@@ -241,9 +265,11 @@ class URRobot:
         servoL at the controller rate, keeping the current orientation.
 
         Returns the run's log; a fault (protective stop, lost feedback, a sample outside the
-        workspace) ends the run with `aborted` set and the arm stopped.
+        workspace) ends the run with `aborted` set and the arm stopped, and so does a `stop()`
+        from another thread once this call has begun.
         """
         self._require()
+        self._stop_requested.clear()  # first thing: a stop() from here on ends this run
         start = self.current_pose().pose
         self.guard.check_path(trajectory.t_s, trajectory.position_mm, start_mm=start.position)
         path = trajectory.resample(self.rate_hz)
@@ -254,7 +280,11 @@ class URRobot:
             self._stream(path, start.quat_wxyz, run)
         except _AbortError as abort:
             run.abort(time.monotonic(), abort.reason)
-            log.error("UR run aborted: %s", abort.reason)
+            log.log(
+                logging.WARNING if abort.requested else logging.ERROR,
+                "UR run aborted: %s",
+                abort.reason,
+            )
             self._stop_after_abort(abort.link_lost)
             return run
         except BaseException as err:
@@ -276,18 +306,25 @@ class URRobot:
         last_t_robot = float(rcv.getTimestamp())
         t_last_new = time.monotonic()
         t0 = time.monotonic()
-        self._servoing = True
         for k, p in enumerate(path.position_mm):
             try:
                 self.guard.check_setpoint(p, velocity[k])
             except SafetyViolation as err:
                 raise _AbortError(str(err)) from err
             target = pose_to_ur(Pose.from_position(p, quat))
-            if not ctl.servoL(target, 0.5, 0.5, dt, self.servo_lookahead_s, self.servo_gain):
+            with self._ctl_lock:
+                # under the lock: once stop() has set the flag, no servoL can follow its stop
+                if self._stop_requested.is_set():
+                    raise _AbortError(STOP_REASON, requested=True)
+                self._servoing = True
+                sent = ctl.servoL(target, 0.5, 0.5, dt, self.servo_lookahead_s, self.servo_gain)
+            if not sent:
                 raise _AbortError("; ".join(self._problems()) or "the controller refused servoL")
             run.command(time.monotonic(), p)
             deadline = t0 + (k + 1) * dt
             while True:
+                if self._stop_requested.is_set():
+                    raise _AbortError(STOP_REASON, requested=True)
                 now = time.monotonic()
                 t_robot = float(rcv.getTimestamp())
                 if t_robot != last_t_robot:
@@ -314,7 +351,8 @@ class URRobot:
         in ur_rtde, and the arm holds its last servo target once targets stop coming; a
         protective stop has already braked it."""
         if link_lost:
-            self._servoing = False
+            with self._ctl_lock:
+                self._servoing = False
             return
         try:
             self.stop()

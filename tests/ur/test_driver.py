@@ -9,7 +9,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from drivers.robot import ConnectionFailed, Robot, RobotNotReady
+from drivers.robot import ConnectionFailed, Robot, RobotNotReady, StreamLog
 from drivers.safety import SafetyViolation
 from drivers.ur import URRobot
 from mocks.ur import MockURController
@@ -175,3 +175,78 @@ def test_lost_connection_mid_run_aborts_within_the_feedback_timeout(
     time.sleep(0.2)
     assert mock.state()["speed_m_s"] == 0.0
     mock.restore_link()
+
+
+class _OverlapProbe:
+    """Wraps the ur_rtde control interface and records calls that overlap in time."""
+
+    def __init__(self, ctl: object) -> None:
+        self.inner = ctl
+        self._guard = threading.Lock()
+        self._active: list[str] = []
+        self.overlaps: list[tuple[str, ...]] = []
+
+    def __getattr__(self, name: str) -> object:
+        attr = getattr(self.inner, name)
+        if not callable(attr):
+            return attr
+
+        def call(*args: object, **kwargs: object) -> object:
+            with self._guard:
+                self._active.append(name)
+                if len(self._active) > 1:
+                    self.overlaps.append(tuple(self._active))
+            try:
+                return attr(*args, **kwargs)
+            finally:
+                with self._guard:
+                    self._active.remove(name)
+
+        return call
+
+
+def test_stop_from_another_thread_ends_the_stream_and_the_motion(
+    robot: URRobot, mock: MockURController
+) -> None:
+    probe = _OverlapProbe(robot._ctl)
+    robot._ctl = probe
+    result: list[object] = []
+    streamer = threading.Thread(
+        target=lambda: result.append(robot.follow(_trajectory(duration_s=4.0, seed=4))),
+        name="robot-stream",
+        daemon=True,
+    )
+    streamer.start()
+    try:
+        time.sleep(0.8)
+        assert mock.state()["speed_m_s"] > 0.01  # mid-run, the arm is moving
+        t_stop = time.monotonic()
+        robot.stop()
+        t_stopped = time.monotonic()
+        streamer.join(timeout=4.0)
+        t_returned = time.monotonic()
+    finally:
+        streamer.join(timeout=5.0)
+        robot._ctl = probe.inner
+    assert not streamer.is_alive()
+    assert t_stopped - t_stop < 0.5, f"stop() took {t_stopped - t_stop:.3f} s"
+    assert t_returned - t_stop < 1.0, f"follow returned {t_returned - t_stop:.3f} s after stop()"
+    (run,) = result
+    assert isinstance(run, StreamLog)
+    assert run.aborted and "stopped by the operator" in run.abort_reason
+    kinds = [e.kind for e in run.events]
+    assert kinds.count("abort") == 1 and "end" not in kinds
+    # no setpoint went out after stop() returned, and the arm stays where it came to rest
+    assert max(run.command_t_s) <= t_stopped
+    time.sleep(0.5)
+    rows = mock.history.samples()
+
+    def travel_mm(since_s: float) -> float:
+        p = rows[rows[:, 0] >= since_s, 1:4]
+        return float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+
+    # braking from 50 mm/s takes well under a millimetre; the old driver went on for ~150 mm
+    assert travel_mm(t_stop) < 5.0, f"the arm moved {travel_mm(t_stop):.1f} mm after stop()"
+    assert travel_mm(t_stopped) < 1.0, f"{travel_mm(t_stopped):.2f} mm after stop() returned"
+    assert mock.state()["speed_m_s"] == 0.0
+    assert probe.overlaps == [], f"concurrent control-interface calls: {probe.overlaps[:3]}"
