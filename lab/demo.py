@@ -28,7 +28,7 @@ def demo_plan(full: bool = False) -> ExperimentPlan:
         repetitions=1,
         duration_s=4.0,
         settle_s=0.2,
-        density_sweep=DensitySweep(grid_sizes=[1, 3, 6, 10]),
+        density_sweep=DensitySweep(grid_sizes=[1, 3, 6, 10], repetitions=1),
         record_video=False,  # 22 runs of lossless 1080p stereo would take about 25 GB
     )
 
@@ -58,7 +58,9 @@ def run_demo(
             ), progress=progress("calibration") if progress else None,
         )  # fmt: skip
         t_cal = time.monotonic() - t0
-        outcomes = run_plan(rig, plan, out_dir, backend, progress("runs") if progress else None)
+        outcomes = run_plan(
+            rig, plan, out_dir, backend, progress("runs") if progress else None, cam_to_robot
+        )
     t_runs = time.monotonic() - t0 - t_cal
     evaluation = evaluate_session(out_dir / "runs", cam_to_robot, out_dir)
     held = cam_to_robot.held_out

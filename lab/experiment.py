@@ -20,9 +20,10 @@ from lab.evaluation.run import run_meta_from_spec
 from lab.progress import Progress
 from lab.recording import Recorder
 from lab.rig import Rig
+from protocol.calibration import CameraToRobot
 from protocol.plan import ExperimentPlan, RunSpec
 from protocol.records import Event, StereoFrame
-from protocol.trajectory import Trajectory, generate_trajectory
+from protocol.trajectory import Rotation, Trajectory, generate_trajectory
 from tracking.backends import Backends, build_backends
 from tracking.masking import mask_frame
 from tracking.queries import centre_template, grid_points
@@ -58,11 +59,27 @@ def centre_of(rig: Rig) -> tuple[float, float, float]:
     return float(x), float(y), float(z)
 
 
-def planned_trajectories(plan: ExperimentPlan, rig: Rig) -> list[tuple[RunSpec, Trajectory]]:
-    """Every run of the plan with its trajectory, each checked by the motion guard first."""
+def stage_rotation(cam_to_robot: CameraToRobot | None) -> Rotation | None:
+    """The camera's axes in the robot frame (the stages' axes with `stage_axes: camera`), from
+    the rotation part of the camera-to-robot calibration."""
+    if cam_to_robot is None:
+        return None
+    R = cam_to_robot.rotation
+    return tuple(tuple(float(v) for v in row) for row in R)  # type: ignore[return-value]
+
+
+def planned_trajectories(
+    plan: ExperimentPlan, rig: Rig, cam_to_robot: CameraToRobot | None = None
+) -> list[tuple[RunSpec, Trajectory]]:
+    """Every run of the plan with its trajectory, each checked by the motion guard first.
+    `cam_to_robot` orients the stages where the plan moves them along the camera's axes."""
     guard = MotionGuard(rig.config.safety)
     out = []
-    for spec in plan.runs(centre_of(rig)):
+    try:
+        specs = plan.runs(centre_of(rig), stage_rotation(cam_to_robot))
+    except ValueError as err:
+        raise PlanRejectedError(str(err)) from None
+    for spec in specs:
         try:
             traj = generate_trajectory(spec.trajectory, STREAM_RATE_HZ)
         except ValueError as err:
@@ -138,6 +155,7 @@ def execute_run(
     )
     frames = tracks = 0
     status, reason = "complete", ""
+    stop_error: Exception | None = None
     streamer = _Streamer(rig, traj, recorder)
     try:
         rig.camera.discard_queued()
@@ -180,24 +198,38 @@ def execute_run(
         status, reason = "aborted", f"{type(err).__name__}: {err}"
         raise
     finally:
-        if status != "complete" or streamer.is_alive():
-            rig.robot.stop()
-        streamer.join(timeout=5.0)
-        summary = streamer.stream.summary() if streamer.stream is not None else {}
-        for event in streamer.stream.events if streamer.stream is not None else []:
-            recorder.write_event(event)
-        stats = {k: float(v) for k, v in summary.items() if isinstance(v, int | float)}
-        stats.update(
-            {
-                f"camera_{k}": float(v)
-                for k, v in asdict(rig.camera.stats()).items()
-                if isinstance(v, int | float)
-            }
-        )
-        recorder.close(status, reason, stats)  # type: ignore[arg-type]
-        log.info(
-            "run %s: %s %s (%d frames, %d tracks)", spec.run_id, status, reason, frames, tracks
-        )
+        stats: dict[str, float] = {}
+        summary: dict[str, float | int | bool | str] = {}
+        try:
+            if status != "complete" or streamer.is_alive():
+                try:
+                    rig.robot.stop()
+                except Exception as err:  # noted in the recording; the run's own error goes on
+                    log.exception("run %s: stopping the robot failed", spec.run_id)
+                    stop_error = err
+                    status = "aborted"
+                    reason = f"{reason}; " if reason else ""
+                    reason += f"stopping the robot failed: {type(err).__name__}: {err}"
+            if streamer.ident is not None:  # it never started where the run failed early
+                streamer.join(timeout=5.0)
+            summary = streamer.stream.summary() if streamer.stream is not None else {}
+            for event in streamer.stream.events if streamer.stream is not None else []:
+                recorder.write_event(event)
+            stats = {k: float(v) for k, v in summary.items() if isinstance(v, int | float)}
+            stats.update(
+                {
+                    f"camera_{k}": float(v)
+                    for k, v in asdict(rig.camera.stats()).items()
+                    if isinstance(v, int | float)
+                }
+            )
+        finally:  # the recording is closed whatever failed above
+            recorder.close(status, reason, stats)  # type: ignore[arg-type]
+            log.info(
+                "run %s: %s %s (%d frames, %d tracks)", spec.run_id, status, reason, frames, tracks
+            )
+    if stop_error is not None:  # the run itself went well, but the robot may still be moving
+        raise stop_error
     return RunOutcome(spec.run_id, run_dir, status, reason, frames, tracks, summary)
 
 
@@ -207,9 +239,10 @@ def run_plan(
     out_dir: Path,
     backend: str = "classical",
     progress: Progress | None = None,
+    cam_to_robot: CameraToRobot | None = None,
 ) -> list[RunOutcome]:
     """Execute every run of the plan (checked against the safety limits before any motion)."""
-    runs = planned_trajectories(plan, rig)
+    runs = planned_trajectories(plan, rig, cam_to_robot)
     runs_dir = Path(out_dir) / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
     outcomes = []

@@ -88,7 +88,8 @@ class Rig:
             self.robot.stop()
         except Exception:  # the robot may already be gone; closing goes on regardless
             log.exception("stopping the robot while closing the rig failed")
-        self._stack.close()
+        finally:  # also after a second Ctrl-C during the stop
+            self._stack.close()
 
 
 def _load_stereo(config: RigConfig) -> StereoCalibration:
@@ -119,11 +120,11 @@ def _real_rig(config: RigConfig, confirm: Callable[[str], bool]) -> Rig:
     stack.callback(robot.close)
     try:
         camera = V4L2StereoCamera(config.cameras)
+        stack.callback(camera.close)
+        home = Pose.from_position(config.home_mm, robot.current_pose().pose.quat_wxyz)
     except BaseException:
         stack.close()
         raise
-    stack.callback(camera.close)
-    home = Pose.from_position(config.home_mm, robot.current_pose().pose.quat_wxyz)
     return Rig(
         config, robot, camera, stereo, OperatorMount(confirm), home, config.rig,
         board_centre_tool_mm=config.board.centre_tool_mm, _stack=stack,

@@ -16,6 +16,16 @@ from protocol.io import atomic_write_text, model_from_mapping
 Matrix = list[list[float]]
 
 
+def nearest_rotation(A: np.ndarray) -> np.ndarray:
+    """The rotation R of the polar decomposition A = R S (the rotation closest to A)."""
+    U, _, Vt = np.linalg.svd(np.asarray(A, dtype=float))
+    R = U @ Vt
+    if np.linalg.det(R) < 0:  # a reflection: flip the weakest direction
+        U[:, -1] *= -1
+        R = U @ Vt
+    return R
+
+
 def _as_matrix(value: object, shape: tuple[int, int], name: str) -> Matrix:
     arr = np.asarray(value, dtype=float)
     if arr.size != shape[0] * shape[1]:
@@ -164,6 +174,11 @@ class CameraToRobot(BaseModel):
         p = np.asarray(points_cam_mm, dtype=float)
         M = self.matrix
         return p @ M[:, :3].T + M[:, 3]
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """The rotation part of the linear map (3x3): the camera's axes in the robot frame."""
+        return nearest_rotation(self.matrix[:, :3])
 
     def apply_direction(self, vectors_cam_mm: np.ndarray) -> np.ndarray:
         """Map displacement vectors (no translation) into the robot frame."""

@@ -7,7 +7,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from protocol.poses import PoseSetSpec
-from protocol.trajectory import Stage, TrajectorySpec
+from protocol.trajectory import Rotation, Stage, TrajectorySpec
 
 Phantom = Literal["tissue", "print3d"]
 
@@ -33,7 +33,8 @@ class VirtualMask(BaseModel):
 
 
 class DensitySweep(BaseModel):
-    """Query-grid sizes from 1x1 up to n x n at one velocity."""
+    """Query-grid sizes from 1x1 up to n x n at one velocity, each on `repetitions` trajectories
+    (the paper shows three sweep runs)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -42,6 +43,7 @@ class DensitySweep(BaseModel):
     velocity_mm_s: float = Field(default=50.0, gt=0)
     stage: Stage = "xyz"
     phantom: Phantom = "tissue"
+    repetitions: int = Field(default=3, ge=1, le=20)
 
     @field_validator("grid_sizes")
     @classmethod
@@ -89,6 +91,11 @@ class ExperimentPlan(BaseModel):
     )
     seed: int = 0
     calibration: PoseSetSpec = Field(default_factory=PoseSetSpec)
+    stage_axes: Literal["camera", "robot"] = Field(
+        default="camera",
+        description="axes the stages move along and are measured on: the camera's (z is depth, "
+        "as in the paper; needs the camera-to-robot calibration) or the robot base's",
+    )
 
     @field_validator("velocities_mm_s")
     @classmethod
@@ -111,6 +118,7 @@ class ExperimentPlan(BaseModel):
         velocity_mm_s: float,
         repetition: int,
         centre_mm: tuple[float, float, float],
+        R_robot_cam: Rotation | None = None,
     ) -> TrajectorySpec:
         """The trajectory of one cell; three repetitions give three distinct seeds."""
         seed = self.seed * 100_000 + round(velocity_mm_s * 10) * 10 + repetition
@@ -122,10 +130,19 @@ class ExperimentPlan(BaseModel):
             centre_mm=centre_mm,
             max_accel_mm_s2=self.max_accel_mm_s2,
             seed=seed,
+            R_robot_cam=R_robot_cam if self.stage_axes == "camera" else None,
         )
 
-    def runs(self, centre_mm: tuple[float, float, float]) -> list[RunSpec]:
-        """Expand the plan into runs, protocol first, then the density sweep."""
+    def runs(
+        self, centre_mm: tuple[float, float, float], R_robot_cam: Rotation | None = None
+    ) -> list[RunSpec]:
+        """Expand the plan into runs, protocol first, then the density sweep. With `stage_axes`
+        "camera" the camera's orientation in the robot frame, `R_robot_cam`, is required."""
+        if self.stage_axes == "camera" and R_robot_cam is None:
+            raise ValueError(
+                "stage_axes 'camera' needs the camera's orientation in the robot frame (the "
+                "camera-to-robot calibration); calibrate first, or set stage_axes: robot"
+            )
         out: list[RunSpec] = []
         for phantom in self.phantoms:
             for stage in self.stages:
@@ -135,7 +152,9 @@ class ExperimentPlan(BaseModel):
                             RunSpec(
                                 run_id=f"{phantom}-{stage}-v{v:g}-r{rep}",
                                 phantom=phantom,
-                                trajectory=self.trajectory_spec(stage, v, rep, centre_mm),
+                                trajectory=self.trajectory_spec(
+                                    stage, v, rep, centre_mm, R_robot_cam
+                                ),
                                 repetition=rep,
                                 grid_size=self.grid_size,
                                 template_px=self.template_px,
@@ -143,18 +162,21 @@ class ExperimentPlan(BaseModel):
                         )
         sweep = self.density_sweep
         if sweep.enabled:
-            for n in sweep.grid_sizes:
-                out.append(
-                    RunSpec(
-                        run_id=f"{sweep.phantom}-{sweep.stage}-v{sweep.velocity_mm_s:g}-n{n}",
-                        phantom=sweep.phantom,
-                        trajectory=self.trajectory_spec(
-                            sweep.stage, sweep.velocity_mm_s, 0, centre_mm
-                        ),
-                        repetition=0,
-                        grid_size=n,
-                        template_px=self.template_px,
-                        group="density",
-                    )
+            for rep in range(sweep.repetitions):
+                traj = self.trajectory_spec(
+                    sweep.stage, sweep.velocity_mm_s, rep, centre_mm, R_robot_cam
                 )
+                for n in sweep.grid_sizes:
+                    out.append(
+                        RunSpec(
+                            run_id=f"{sweep.phantom}-{sweep.stage}-v{sweep.velocity_mm_s:g}"
+                            f"-n{n}-r{rep}",
+                            phantom=sweep.phantom,
+                            trajectory=traj,
+                            repetition=rep,
+                            grid_size=n,
+                            template_px=self.template_px,
+                            group="density",
+                        )
+                    )
         return out

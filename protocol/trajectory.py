@@ -4,7 +4,9 @@ A trajectory is a chain of random waypoints inside the box. In 2D and 3D, each c
 replaced by a circular fillet of radius v^2 / a_max, so the path speed stays constant and the
 centripetal acceleration stays within the limit. A 1D (Z-only) path cannot turn, so it stops
 and reverses at each waypoint with a trapezoidal speed profile. Every path starts at the box
-centre at rest and ends at rest after exactly `duration_s`.
+centre at rest and ends at rest after exactly `duration_s`. The box and the stage's axes are the
+camera's where the spec gives its orientation (`R_robot_cam`, as the paper's stages mean depth
+and the image plane), else the robot base's; positions are always in the robot base frame.
 """
 
 from __future__ import annotations
@@ -14,11 +16,13 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from protocol.pose import Pose
 
 Stage = Literal["z", "xy", "xyz"]
+Vector3 = tuple[float, float, float]
+Rotation = tuple[Vector3, Vector3, Vector3]
 STAGE_AXES: dict[str, tuple[int, ...]] = {"z": (2,), "xy": (0, 1), "xyz": (0, 1, 2)}
 _STAGE_CODE = {"z": 1, "xy": 2, "xyz": 3}
 _DS_MM = 0.02  # arclength resolution of the dense path
@@ -36,6 +40,20 @@ class TrajectorySpec(BaseModel):
     centre_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
     max_accel_mm_s2: float = Field(default=2000.0, gt=0)
     seed: int = 0
+    R_robot_cam: Rotation | None = Field(
+        default=None,
+        description="the camera's axes in the robot base frame (columns): the stage moves along "
+        "them, so that z is depth; None: along the robot base axes",
+    )
+
+    @field_validator("R_robot_cam")
+    @classmethod
+    def _rotation(cls, v: Rotation | None) -> Rotation | None:
+        if v is not None:
+            R = np.asarray(v, dtype=float)
+            if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) <= 0:
+                raise ValueError("R_robot_cam must be a rotation matrix (orthonormal, det +1)")
+        return v
 
     @property
     def axes(self) -> tuple[int, ...]:
@@ -277,9 +295,12 @@ def generate_trajectory(spec: TrajectorySpec, rate_hz: float = 250.0) -> Traject
     if t[-1] < spec.duration_s - 1e-9:
         t = np.append(t, spec.duration_s)
     s_t = _arclength_at(t, t_dense, s_cut, speed)
-    position = np.tile(np.asarray(spec.centre_mm, dtype=float), (len(t), 1))
+    offset = np.zeros((len(t), 3))
     for j, axis in enumerate(axes):
-        position[:, axis] += np.interp(s_t, s_cut, local[:, j])
+        offset[:, axis] = np.interp(s_t, s_cut, local[:, j])
+    if spec.R_robot_cam is not None:
+        offset = offset @ np.asarray(spec.R_robot_cam, dtype=float).T
+    position = np.asarray(spec.centre_mm, dtype=float) + offset
     cruise = np.interp(s_t, s_cut, speed) >= 0.999 * v
     return Trajectory(t, position, cruise, spec)
 

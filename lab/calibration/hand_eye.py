@@ -14,7 +14,7 @@ from typing import Literal
 
 import numpy as np
 
-from protocol.calibration import CameraToRobot, Residuals
+from protocol.calibration import CameraToRobot, Residuals, nearest_rotation
 
 Kind = Literal["affine", "rigid"]
 _MIN_ROTATION_SPREAD_RAD = 1e-3
@@ -135,9 +135,9 @@ class AffineParts:
     def of(cls, M: np.ndarray) -> AffineParts:
         """Decompose the linear part of a 3x4 transform."""
         A = np.asarray(M, dtype=float)[:, :3]
-        U, s, Vt = np.linalg.svd(A)
-        R = U @ Vt
-        S = Vt.T @ np.diag(s) @ Vt
+        R = nearest_rotation(A)
+        S = R.T @ A
+        s = np.linalg.svd(A, compute_uv=False)
         angle = np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
         off = S - np.diag(np.diag(S))
         shear = float(np.abs(off).max() / np.mean(np.diag(S)))

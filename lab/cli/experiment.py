@@ -93,7 +93,9 @@ def run(
     with open_rig(config, _confirm) as rig:
         cam_to_robot = rig.camera_to_robot()
         with _bars() as bars:
-            outcomes = run_plan(rig, plan, out, backend or config.tracking.backend, bars("runs"))
+            outcomes = run_plan(
+                rig, plan, out, backend or config.tracking.backend, bars("runs"), cam_to_robot
+            )
     evaluation = evaluate_session(out / "runs", cam_to_robot, out)
     aborted = [o for o in outcomes if o.status != "complete"]
     print(

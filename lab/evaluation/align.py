@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -12,13 +12,20 @@ from protocol.calibration import CameraToRobot
 
 @dataclass(frozen=True)
 class AlignedPaths:
-    """Displacements from the first valid tracked sample, robot frame, at the tracked frames' times."""
+    """Displacements from the first valid tracked sample at the tracked frames' times: robot
+    frame, or the camera's axes after `in_camera_axes`."""
 
     t_s: np.ndarray
     tracked_mm: np.ndarray
     truth_mm: np.ndarray
     n_frames: int
     n_valid: int
+
+    def in_camera_axes(self, R_robot_cam: np.ndarray) -> AlignedPaths:
+        """Both paths expressed along the camera's axes (`R_robot_cam`: those axes as columns
+        in the robot frame), where a stage moved along them."""
+        R = np.asarray(R_robot_cam, dtype=float)
+        return replace(self, tracked_mm=self.tracked_mm @ R, truth_mm=self.truth_mm @ R)
 
 
 def truth_at(run: RunData, t_s: np.ndarray) -> np.ndarray:

@@ -15,7 +15,8 @@ THRESHOLDS_MM = (1.0, 2.0, 4.0)
 
 @dataclass(frozen=True)
 class RunMetrics:
-    """Errors of one run in mm (robot frame) and the share of frames within 1 / 2 / 4 mm."""
+    """Errors of one run in mm (along the stage's axes: the camera's or the robot's) and the
+    share of frames within 1 / 2 / 4 mm."""
 
     mean_error_mm: float
     std_error_mm: float
@@ -74,8 +75,11 @@ def compute_metrics(
 def evaluate_run(
     run: RunData, cam_to_robot: CameraToRobot, video_latency_s: float = 0.0
 ) -> tuple[RunMetrics, AlignedPaths]:
-    """Align one run and measure it along the axes its stage moved."""
+    """Align one run and measure it along the axes its stage moved (the camera's where it moved
+    along them, else the robot's)."""
     paths = align(run, cam_to_robot, video_latency_s)
+    if run.meta.R_robot_cam is not None:
+        paths = paths.in_camera_axes(np.asarray(run.meta.R_robot_cam))
     return compute_metrics(paths, run.meta.axes, video_latency_s), paths
 
 

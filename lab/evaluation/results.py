@@ -12,7 +12,8 @@ from lab.evaluation.metrics import RunMetrics, RunResult
 from protocol.io import atomic_write_text
 
 ID_COLUMNS = (
-    "run_id", "phantom", "stage", "velocity_mm_s", "trajectory", "n_points", "backend", "group",
+    "run_id", "phantom", "stage", "stage_axes", "velocity_mm_s", "trajectory", "n_points",
+    "backend", "group",
 )  # fmt: skip
 METRIC_COLUMNS = tuple(RunMetrics.__dataclass_fields__)
 COLUMNS = ID_COLUMNS + METRIC_COLUMNS

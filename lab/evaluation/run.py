@@ -9,7 +9,7 @@ import numpy as np
 
 from protocol.plan import RunSpec
 from protocol.records import RobotSample, TrackSample
-from protocol.trajectory import STAGE_AXES, Stage
+from protocol.trajectory import STAGE_AXES, Rotation, Stage
 
 
 @dataclass(frozen=True)
@@ -25,11 +25,22 @@ class RunMeta:
     backend: str
     group: str = "protocol"
     complete: bool = True
+    R_robot_cam: Rotation | None = None  # the stage moved along the camera's axes, oriented so
+
+    def __post_init__(self) -> None:
+        if self.R_robot_cam is not None:  # lists, as read back from JSON
+            rows = tuple(tuple(float(v) for v in row) for row in self.R_robot_cam)
+            object.__setattr__(self, "R_robot_cam", rows)
 
     @property
     def axes(self) -> tuple[int, ...]:
         """Indices of the axes the stage moved."""
         return STAGE_AXES[self.stage]
+
+    @property
+    def stage_axes(self) -> str:
+        """Whose axes the stage moved along and is measured on: "camera" or "robot"."""
+        return "robot" if self.R_robot_cam is None else "camera"
 
 
 @dataclass(frozen=True)
@@ -81,4 +92,5 @@ def run_meta_from_spec(spec: RunSpec, backend: str, complete: bool = True) -> Ru
         backend=backend,
         group=spec.group,
         complete=complete,
+        R_robot_cam=traj.R_robot_cam,
     )

@@ -53,10 +53,16 @@ def error_vs_points(results: Sequence[RunResult], path: Path) -> bool:
     if not runs:
         return False
     fig, ax = plt.subplots(figsize=(6, 4))
-    n = np.array([r.meta.n_points for r in runs])
-    e = np.array([r.metrics.mean_error_mm for r in runs])
-    order = np.argsort(n)
-    ax.plot(n[order], e[order], marker="o")
+    by_trajectory: dict[str, list[RunResult]] = defaultdict(list)
+    for r in runs:
+        by_trajectory[r.meta.trajectory].append(r)
+    for name, rs in sorted(by_trajectory.items()):
+        n = np.array([r.meta.n_points for r in rs])
+        e = np.array([r.metrics.mean_error_mm for r in rs])
+        order = np.argsort(n)
+        ax.plot(n[order], e[order], marker="o", label=f"run {name}")
+    if len(by_trajectory) > 1:
+        ax.legend()
     ax.set_xscale("log")
     ax.set_xlabel("number of query points")
     ax.set_ylabel("mean error (mm)")
@@ -78,7 +84,7 @@ def tracked_vs_true(result: RunResult, path: Path) -> bool:
     for ax, k in zip(axes[:, 0], axes_idx, strict=True):
         ax.plot(t, p.truth_mm[:, k], label="robot", color="black", lw=1.2)
         ax.plot(t, p.tracked_mm[:, k], label="tracked", color="tab:red", lw=0.9)
-        ax.set_ylabel(f"{_AXIS_NAMES[k]} (mm)")
+        ax.set_ylabel(f"{result.meta.stage_axes} {_AXIS_NAMES[k]} (mm)")
         ax.grid(alpha=0.3)
     axes[0, 0].set_title(f"{result.meta.run_id}: mean error {result.metrics.mean_error_mm:.2f} mm")
     axes[0, 0].legend(loc="upper right")

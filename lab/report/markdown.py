@@ -77,6 +77,12 @@ def calibration_table(calibrations: Sequence[CameraToRobot]) -> list[str]:
     return lines
 
 
+def _stage_axes_line(results: Sequence[RunResult]) -> str:
+    """How many runs were measured on the camera's and on the robot's axes."""
+    camera = sum(r.meta.stage_axes == "camera" for r in results)
+    return f"here: {camera} runs on the camera's axes, {len(results) - camera} on the robot's"
+
+
 def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", text)
 
@@ -98,7 +104,9 @@ def write_report(
     lines += [
         "",
         "Metric: initial positions subtracted from both paths; mean Euclidean distance over the",
-        "axes the stage moved (z: z only; xy: x and y; xyz: all), robot frame, mm.",
+        "axes the stage moved (z: z only; xy: x and y; xyz: all), mm, on the camera's axes",
+        "(z: depth) where the stages moved along them, else on the robot base's",
+        f"({_stage_axes_line(results)}).",
         "",
         "## Summary",
         "",

@@ -28,6 +28,7 @@ def _run(
     offset_robot_mm=(0, 0, 0),
     complete=True,
     run_id: str = "r",
+    R_robot_cam=None,
 ) -> RunData:
     t_truth = np.arange(0, 10, 1 / 250)
     t_track = np.arange(0.5, 9.5, 1 / 30)
@@ -35,7 +36,10 @@ def _run(
     seen = _path(t_track - delay_s)  # the scene each frame shows
     seen[1:] += np.asarray(offset_robot_mm, float)  # an error that starts after the first frame
     cam = (seen - CAL.matrix[:, 3]) @ R  # robot -> camera frame (R orthonormal)
-    meta = RunMeta(run_id, "tissue", stage, 30.0, "r0", 9, "classical", complete=complete)  # type: ignore[arg-type]
+    meta = RunMeta(
+        run_id, "tissue", stage, 30.0, "r0", 9, "classical",  # type: ignore[arg-type]
+        complete=complete, R_robot_cam=R_robot_cam,
+    )  # fmt: skip
     return RunData(meta, t_track, cam, np.ones(len(t_track), bool), t_truth, robot_pos)
 
 
@@ -93,3 +97,18 @@ def test_incomplete_runs_are_skipped_unless_included() -> None:
     assert len(results) == 1 and skipped == ["r (incomplete)"]
     results, skipped = evaluate_runs(runs, CAL, include_incomplete=True)
     assert len(results) == 2 and not skipped
+
+
+def test_a_camera_axes_stage_is_measured_along_the_cameras_axes() -> None:
+    depth_error = R[:, 2] * 2.0  # 2 mm along the optical axis, in the robot frame
+    lateral_error = R[:, 0] * 2.0  # 2 mm along the image's x axis
+    R_rows = [list(row) for row in R]  # as read back from a run's JSON notes
+    on_depth, paths = evaluate_run(_run("z", offset_robot_mm=depth_error, R_robot_cam=R_rows), CAL)
+    lateral, _ = evaluate_run(_run("z", offset_robot_mm=lateral_error, R_robot_cam=R_rows), CAL)
+    robot_axes, _ = evaluate_run(_run("z", offset_robot_mm=lateral_error), CAL)
+    n = on_depth.n_valid
+    assert on_depth.mean_error_mm == pytest.approx(2.0 * (n - 1) / n, rel=1e-3)
+    assert on_depth.error_z_mm == pytest.approx(on_depth.mean_error_mm, rel=1e-6)
+    assert lateral.mean_error_mm < 1e-3  # lateral error does not count in a depth stage
+    assert robot_axes.mean_error_mm > 0.1  # on the robot's z it would (R tilts the camera)
+    assert np.allclose(paths.truth_mm, (_path(paths.t_s) - _path(paths.t_s[:1])) @ R, atol=0.01)

@@ -34,6 +34,7 @@ def _plan(**kw) -> ExperimentPlan:
         "settle_s": 0.1,
         "density_sweep": DensitySweep(enabled=False),
         "record_video": False,  # timing, truth and tracks are what these tests read
+        "stage_axes": "robot",  # the camera's axes need a calibration (the end-to-end tests)
     }
     return ExperimentPlan(**{**base, **kw})
 
@@ -63,6 +64,14 @@ def test_plan_leaving_the_workspace_is_refused_before_any_motion(rig, tmp_path: 
         planned_trajectories(_plan(), tight_rig)
     with pytest.raises(PlanRejectedError, match="leaves the workspace"):
         run_plan(tight_rig, _plan(), tmp_path)
+    assert not (tmp_path / "runs").exists()
+
+
+def test_camera_stage_axes_without_a_calibration_are_refused_before_any_motion(
+    rig, tmp_path: Path
+) -> None:
+    with pytest.raises(PlanRejectedError, match="stage_axes 'camera' needs"):
+        run_plan(rig, _plan(stage_axes="camera"), tmp_path)
     assert not (tmp_path / "runs").exists()
 
 
@@ -100,7 +109,7 @@ def test_calibrate_run_and_evaluate_end_to_end(rig, tmp_path: Path) -> None:
         rig, tmp_path / "calibration", PoseSetSpec(centre_mm=centre, counts=(3, 2, 2))
     )
     assert fit.held_out is not None and fit.held_out.mean_mm < 0.062  # half the paper's 0.124 mm
-    outcomes = run_plan(rig, _plan(), tmp_path, "classical")
+    outcomes = run_plan(rig, _plan(stage_axes="camera"), tmp_path, "classical", cam_to_robot=fit)
     assert [o.status for o in outcomes] == ["complete"]
     assert outcomes[0].frames >= 1.5 * 30
     assert outcomes[0].stream["feedback_rate_hz"] > 60  # EGM shares the cores with rendering
@@ -120,6 +129,7 @@ def test_calibrate_run_and_evaluate_end_to_end(rig, tmp_path: Path) -> None:
         "mean_error_mm",
     } <= set(rows[0])
     assert rows[0]["phantom"] == "tissue" and rows[0]["n_points"] == "9"
+    assert rows[0]["stage_axes"] == "camera"
     assert evaluation.report.exists() and "error vs velocity" in evaluation.report.read_text()
 
 
@@ -130,7 +140,7 @@ def test_ur_mock_rig_runs_the_same_session_with_comparable_results(tmp_path: Pat
         fit = calibrate_rig(
             ur_rig, tmp_path / "calibration", PoseSetSpec(centre_mm=centre, counts=(3, 2, 2))
         )
-        outcomes = run_plan(ur_rig, _plan(), tmp_path, "classical")
+        outcomes = run_plan(ur_rig, _plan(stage_axes="camera"), tmp_path, "classical", None, fit)
     assert [o.status for o in outcomes] == ["complete"]
     assert fit.held_out is not None and fit.held_out.mean_mm < 0.062
     evaluation = evaluate_session(tmp_path / "runs", fit, tmp_path)
@@ -162,3 +172,48 @@ def test_any_failure_mid_run_leaves_an_aborted_recording_and_a_stopped_robot(
     p0 = rig.robot.current_pose().pose.position
     time.sleep(0.3)
     assert np.linalg.norm(rig.robot.current_pose().pose.position - p0) < 0.05
+
+
+def test_a_failure_before_the_stream_starts_still_closes_the_recording(
+    rig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    plan = _plan(duration_s=1.0)
+    ((spec, traj),) = planned_trajectories(plan, rig)
+
+    def no_frame(timeout_s=None):
+        raise TimeoutError("no stereo pair within 2 s")
+
+    monkeypatch.setattr(rig.camera, "read", no_frame)
+    with pytest.raises(TimeoutError, match="no stereo pair"):  # the run's own error, unmasked
+        execute_run(rig, spec, traj, plan, tmp_path, "classical")
+    reader = RunReader(tmp_path / spec.run_id)
+    assert reader.status == "aborted" and "TimeoutError: no stereo pair" in reader.manifest.reason
+
+
+def test_a_failing_robot_stop_is_noted_and_the_recording_still_closed(
+    rig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    plan = _plan(duration_s=2.0)
+    ((spec, traj),) = planned_trajectories(plan, rig)
+    real_read, real_stop, calls = rig.camera.read, rig.robot.stop, []
+
+    def failing_read(timeout_s=None):
+        calls.append(1)
+        if len(calls) == 10:
+            raise MemoryError("frame buffer exhausted")
+        return real_read(timeout_s)
+
+    def failing_stop():
+        raise ConnectionError("controller unreachable")
+
+    monkeypatch.setattr(rig.camera, "read", failing_read)
+    monkeypatch.setattr(rig.robot, "stop", failing_stop)
+    try:
+        with pytest.raises(MemoryError):
+            execute_run(rig, spec, traj, plan, tmp_path, "classical")
+    finally:
+        real_stop()
+    reader = RunReader(tmp_path / spec.run_id)
+    assert reader.status == "aborted"
+    assert "MemoryError: frame buffer exhausted" in reader.manifest.reason
+    assert "stopping the robot failed: ConnectionError" in reader.manifest.reason

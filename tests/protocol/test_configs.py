@@ -129,16 +129,28 @@ def test_pose_set_is_a_serpentine_grid_with_a_held_out_split() -> None:
     assert len(np.unique(ps.positions_mm, axis=0)) == 125
 
 
+R_ROBOT_CAM = ((0.0, -1.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 0.0, -1.0))  # looking down
+
+
 def test_plan_expands_to_the_papers_protocol() -> None:
-    runs = ExperimentPlan().runs((400.0, 0.0, 300.0))
+    runs = ExperimentPlan().runs((400.0, 0.0, 300.0), R_ROBOT_CAM)
     protocol = [r for r in runs if r.group == "protocol"]
     density = [r for r in runs if r.group == "density"]
     assert len(protocol) == 2 * 3 * 8 * 3
-    assert [r.grid_size for r in density] == list(range(1, 11))
+    assert [r.grid_size for r in density] == list(range(1, 11)) * 3  # three sweep runs
+    assert len({r.trajectory.seed for r in density}) == 3
     assert all(r.trajectory.speed_mm_s == 50 for r in density)
+    assert all(r.trajectory.R_robot_cam == R_ROBOT_CAM for r in runs)
     seeds = {
         (r.phantom, r.trajectory.stage, r.trajectory.speed_mm_s, r.trajectory.seed)
         for r in protocol
     }
     assert len(seeds) == len(protocol)
     assert len({r.run_id for r in runs}) == len(runs)
+
+
+def test_camera_stage_axes_need_the_cameras_orientation() -> None:
+    with pytest.raises(ValueError, match="stage_axes 'camera' needs"):
+        ExperimentPlan().runs((400.0, 0.0, 300.0))
+    runs = ExperimentPlan(stage_axes="robot").runs((400.0, 0.0, 300.0), R_ROBOT_CAM)
+    assert all(r.trajectory.R_robot_cam is None for r in runs)

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.pose import Pose
+from protocol.pose import Pose, rotvec_to_matrix
 from protocol.trajectory import STAGE_AXES, TrajectorySpec, generate_trajectory, trajectory_seeds
 
 CENTRE = (400.0, 0.0, 300.0)
@@ -106,3 +106,27 @@ def test_pose_at_moves_the_home_pose_by_the_path_and_keeps_its_orientation() -> 
         assert np.allclose(pose.position, np.array(CENTRE) + traj.position_at(t_s))
         assert pose.quat_wxyz == home.quat_wxyz
     assert not np.allclose(traj.pose_at(home, 7.3).position, home.position)
+
+
+R_ROBOT_CAM = ((0.0, -1.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 0.0, -1.0))  # looking down
+
+
+def test_a_camera_z_stage_moves_along_the_optical_axis_inside_the_cube() -> None:
+    R = np.array(R_ROBOT_CAM) @ rotvec_to_matrix(np.array([0.3, -0.5, 0.2]))  # a tilted scope
+    R_tuple = tuple(tuple(float(v) for v in row) for row in R)
+    spec = TrajectorySpec(stage="z", speed_mm_s=40.0, duration_s=5.0, R_robot_cam=R_tuple)
+    traj = generate_trajectory(spec, 100.0)
+    offset_cam = traj.position_mm @ R  # robot-frame offsets (centre 0) in camera axes
+    assert np.abs(offset_cam[:, :2]).max() < 1e-9  # only depth changes
+    assert 10.0 < np.ptp(offset_cam[:, 2]) <= 30.0 + 1e-9
+    assert np.abs(traj.position_mm[:, 2]).max() < 0.95 * np.abs(offset_cam[:, 2]).max()
+    spec_xy = spec.model_copy(update={"stage": "xy"})
+    offset_xy = generate_trajectory(spec_xy, 100.0).position_mm @ R
+    assert np.abs(offset_xy[:, 2]).max() < 1e-9 and np.abs(offset_xy).max() <= 15.0 + 1e-9
+
+
+def test_the_stage_rotation_must_be_a_rotation() -> None:
+    with pytest.raises(ValueError, match="rotation matrix"):
+        TrajectorySpec(R_robot_cam=((2.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)))
+    with pytest.raises(ValueError, match="rotation matrix"):
+        TrajectorySpec(R_robot_cam=((-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)))
