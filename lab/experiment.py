@@ -109,6 +109,17 @@ class _Streamer(threading.Thread):
             self.error = err
 
 
+def _stop_until_ended(rig: Rig, streamer: _Streamer, grace_s: float = 5.0) -> None:
+    """Stop the robot and wait for the stream thread to end, stopping again while it runs: a
+    stop that lands just before `follow` begins is cleared by it, the next one is not."""
+    deadline = time.monotonic() + grace_s
+    rig.robot.stop()
+    while streamer.is_alive() and time.monotonic() < deadline:
+        streamer.join(timeout=0.25)
+        if streamer.is_alive():
+            rig.robot.stop()
+
+
 def _make_tracker(rig: Rig, backend: str) -> tuple[Tracker3D, Backends]:
     options = rig.config.tracking
     backends = build_backends(
@@ -203,7 +214,7 @@ def execute_run(
         try:
             if status != "complete" or streamer.is_alive():
                 try:
-                    rig.robot.stop()
+                    _stop_until_ended(rig, streamer)
                 except Exception as err:  # noted in the recording; the run's own error goes on
                     log.exception("run %s: stopping the robot failed", spec.run_id)
                     stop_error = err

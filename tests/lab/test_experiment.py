@@ -217,3 +217,31 @@ def test_a_failing_robot_stop_is_noted_and_the_recording_still_closed(
     assert reader.status == "aborted"
     assert "MemoryError: frame buffer exhausted" in reader.manifest.reason
     assert "stopping the robot failed: ConnectionError" in reader.manifest.reason
+
+
+def test_a_stop_landing_before_the_stream_begins_still_stops_it(
+    rig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    plan = _plan(duration_s=3.0)
+    ((spec, traj),) = planned_trajectories(plan, rig)
+    real_read, real_follow, calls = rig.camera.read, rig.robot.follow, []
+
+    def late_follow(trajectory, on_sample=None):
+        time.sleep(0.4)  # the stream thread is slow to start: the runner's stop comes first
+        return real_follow(trajectory, on_sample=on_sample)
+
+    def failing_read(timeout_s=None):
+        calls.append(1)
+        if len(calls) == 2:  # the first frame after the stream thread started
+            raise MemoryError("frame buffer exhausted")
+        return real_read(timeout_s)
+
+    monkeypatch.setattr(rig.robot, "follow", late_follow)
+    monkeypatch.setattr(rig.camera, "read", failing_read)
+    t0 = time.monotonic()
+    with pytest.raises(MemoryError):
+        execute_run(rig, spec, traj, plan, tmp_path, "classical")
+    assert time.monotonic() - t0 < 2.5  # not the whole 3 s trajectory
+    moved = np.linalg.norm(rig.robot.current_pose().pose.position - traj.position_mm[0])
+    assert moved < 10.0
+    assert RunReader(tmp_path / spec.run_id).status == "aborted"
