@@ -219,29 +219,35 @@ def _least_median_affine(
 
 
 def reject_gross_outliers(observations: Sequence[PoseObservation]) -> tuple[PoseObservation, ...]:
-    """Mark poses far from a first affine fit on the training poses as unusable, with the reason."""
+    """Mark training poses far from a first affine fit on them as unusable, with the reason.
+
+    Held-out poses are never screened: their residual is the calibration's honest figure, so a
+    bad one counts there (and is logged)."""
     usable = [o for o in observations if o.ok]
-    train = [o for o in usable if not o.held_out]
-    if len(train) < 8:
+    if sum(not o.held_out for o in usable) < 8:
         return tuple(observations)
-    cam = np.array([o.centre_cam_mm for o in train])
-    robot = np.array([o.reported.position for o in train])  # type: ignore[union-attr]
-    M, offset = _least_median_affine(cam, robot)
-    everyone = np.array([o.centre_cam_mm for o in usable])
-    residual = point_residuals_mm(
-        M,
-        everyone,
-        np.array([o.reported.position for o in usable]),
-        None,
-        offset,  # type: ignore[union-attr]
-    )
-    med = float(np.median(residual))
-    sigma = 1.4826 * float(np.median(np.abs(residual - med)))
+    cam = np.array([o.centre_cam_mm for o in usable])
+    robot = np.array([o.reported.position for o in usable])  # type: ignore[union-attr]
+    is_train = np.array([not o.held_out for o in usable])
+    M, offset = _least_median_affine(cam[is_train], robot[is_train])
+    residual = point_residuals_mm(M, cam, robot, None, offset)
+    train_residual = residual[is_train]
+    med = float(np.median(train_residual))
+    sigma = 1.4826 * float(np.median(np.abs(train_residual - med)))
     limit = max(med + 6.0 * sigma, OUTLIER_FLOOR_MM)
-    bad = {o.index: r for o, r in zip(usable, residual, strict=True) if r > limit}
-    for index, r in bad.items():
+    bad = {}
+    for o, r in zip(usable, residual, strict=True):
+        if r <= limit:
+            continue
+        if o.held_out:
+            log.warning(
+                "held-out pose %d: %.2f mm from the first fit (limit %.2f mm); it stays in the "
+                "held-out residual", o.index, r, limit,
+            )  # fmt: skip
+            continue
+        bad[o.index] = r
         log.warning(
-            "pose %d: %.2f mm from the first fit (limit %.2f mm); left out", index, r, limit
+            "pose %d: %.2f mm from the first fit (limit %.2f mm); left out", o.index, r, limit
         )
     return tuple(
         replace(
@@ -260,7 +266,8 @@ def fit_observations(
 ) -> CameraToRobotResult:
     """Fit affine and rigid transforms on the usable observations; `held_out` are pose indices.
 
-    Gross outliers are screened out first (`reject_gross_outliers`) and listed as rejected.
+    Gross outliers among the training poses are screened out first (`reject_gross_outliers`)
+    and listed as rejected; the held-out poses are all measured.
     """
     held_set = {int(i) for i in held_out}
     marked = reject_gross_outliers(

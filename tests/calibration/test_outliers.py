@@ -65,3 +65,13 @@ def test_mismatched_corner_orders_are_refused_before_triangulation() -> None:
     assert "not 2 mm" in correspondence_problem(geometry, left, mirrored, board)
     flipped = right.reshape(4, 5, 2)[::-1].reshape(-1, 2)  # rows upside down
     assert "epipolar" in correspondence_problem(geometry, left, flipped, board)
+
+
+def test_a_bad_held_out_pose_counts_in_the_held_out_residual() -> None:
+    poses = make_pose_set(PoseSetSpec(counts=(4, 4, 3)))
+    bad = int(poses.held_out[0])
+    observations, held_out = _observations((4, 4, 3), 0.02, 3, bad, np.array([0.0, 0.0, 1.0]), True)
+    result = fit_observations(observations, held_out)
+    assert all(o.ok for o in result.observations)  # nothing held out is screened away
+    held = result.affine.held_out
+    assert held is not None and held.max_mm > 0.9  # the 1 mm error shows in the figure
