@@ -34,12 +34,13 @@ def evaluate(
         ),
     ] = None,
     latency_s: Annotated[
-        float, typer.Option("--latency-s", help="video-to-robot latency to apply (s)")
-    ] = 0.0,
-    estimate_latency: Annotated[
-        bool,
-        typer.Option("--estimate-latency", help="estimate the latency from the motion instead"),
-    ] = False,
+        float | None,
+        typer.Option(
+            "--latency-s",
+            help="video-to-robot latency to apply (s); default: estimated from the tracked "
+            "motion (median over the runs), as `stereotap run` does",
+        ),
+    ] = None,
     include_incomplete: Annotated[
         bool, typer.Option("--include-incomplete", help="also evaluate runs that did not finish")
     ] = False,
@@ -47,14 +48,17 @@ def evaluate(
     """Measure tracked against robot paths; write results.csv, report.md and figures."""
     cal_path = calibration or _find_calibration(dirs)
     cam_to_robot = CameraToRobot.load(cal_path)
-    results, skipped = load_and_evaluate(
-        dirs, cam_to_robot, None if estimate_latency else latency_s, include_incomplete
-    )
+    results, skipped = load_and_evaluate(dirs, cam_to_robot, latency_s, include_incomplete)
     for s in skipped:
         print(f"warning: skipped {s}")
     write_results_csv(results, out / "results.csv")
     report = write_report(results, out, [cam_to_robot], skipped)
-    print(f"{len(results)} runs evaluated -> {out / 'results.csv'}, {report}")
+    applied = {r.metrics.video_latency_s for r in results}
+    how = "estimated" if latency_s is None else "given"
+    latency = f"{next(iter(applied)) * 1e3:.1f} ms" if len(applied) == 1 else "none"
+    print(
+        f"{len(results)} runs evaluated ({how} latency {latency}) -> {out / 'results.csv'}, {report}"
+    )
 
 
 def register(app: typer.Typer) -> None:

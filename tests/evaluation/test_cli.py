@@ -62,8 +62,10 @@ def test_evaluate_command(tmp_path: Path) -> None:
     _write_run(session / "c", "c", "z", 40.0, 9.0, "running")
     _write_run(session / "d", "d", "xyz", 50.0, 2.0, "complete", group="density", n=25)
     out = tmp_path / "out"
-    result = CliRunner().invoke(app, ["evaluate", str(session), "--out", str(out)])
+    args = ["evaluate", str(session), "--out", str(out), "--latency-s", "0"]
+    result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
+    assert "given latency 0.0 ms" in result.output
     assert "skipped c (incomplete)" in result.output
     rows = list(csv.DictReader((out / "results.csv").open()))
     assert [r["run_id"] for r in rows] == ["a", "b", "d"]
@@ -76,8 +78,8 @@ def test_evaluate_command(tmp_path: Path) -> None:
     for fig in ("error_vs_velocity.png", "error_vs_points.png", "path_a.png"):
         assert (out / "figures" / fig).stat().st_size > 1000
 
-    again = CliRunner().invoke(
-        app, ["evaluate", str(session), "--out", str(out), "--include-incomplete"]
-    )
+    again = CliRunner().invoke(app, [*args, "--include-incomplete"])
     assert again.exit_code == 0
     assert len(list(csv.DictReader((out / "results.csv").open()))) == 4
+    estimated = CliRunner().invoke(app, ["evaluate", str(session), "--out", str(tmp_path / "e")])
+    assert estimated.exit_code == 0 and "estimated latency" in estimated.output
