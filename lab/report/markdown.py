@@ -23,22 +23,27 @@ def _fmt(x: float) -> str:
 
 
 def summary_table(results: Sequence[RunResult]) -> list[str]:
-    """Mean +/- std of the per-run mean error for each phantom, stage and velocity."""
-    cells: dict[tuple[str, str, float], list[float]] = defaultdict(list)
+    """Mean +/- std of the per-run mean error for each phantom, stage and velocity, over the runs
+    that had a position at all (how many did, and the share of frames with one, are shown)."""
+    cells: dict[tuple[str, str, float], list[RunResult]] = defaultdict(list)
     for r in results:
         if r.meta.group == "protocol":
-            cells[(r.meta.phantom, r.meta.stage, r.meta.velocity_mm_s)].append(
-                r.metrics.mean_error_mm
-            )
+            cells[(r.meta.phantom, r.meta.stage, r.meta.velocity_mm_s)].append(r)
     lines = [
-        "| phantom | stage | velocity (mm/s) | runs | mean error (mm) | std across runs (mm) |",
-        "|---|---|---|---|---|---|",
+        "| phantom | stage | velocity (mm/s) | runs (with a position) | frames with a position "
+        "| mean error (mm) | std across runs (mm) |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for (phantom, stage, v), errs in sorted(cells.items()):
-        e = np.asarray(errs)
+    for (phantom, stage, v), rs in sorted(cells.items()):
+        e = np.array([r.metrics.mean_error_mm for r in rs])
+        e = e[np.isfinite(e)]
+        mean = float(e.mean()) if len(e) else float("nan")
         std = float(np.std(e, ddof=1)) if len(e) > 1 else float("nan")
+        frames = sum(r.metrics.n_frames for r in rs)
+        share = sum(r.metrics.n_valid for r in rs) / frames if frames else 0.0
         lines.append(
-            f"| {phantom} | {stage} | {v:g} | {len(e)} | {_fmt(float(np.nanmean(e)))} | {_fmt(std)} |"
+            f"| {phantom} | {stage} | {v:g} | {len(rs)} ({len(e)}) | {share:.0%} | {_fmt(mean)} "
+            f"| {_fmt(std)} |"
         )
     return lines
 

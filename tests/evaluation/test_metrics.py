@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from lab.evaluation.batch import evaluate_runs
 from lab.evaluation.latency import session_latency_s
-from lab.evaluation.metrics import evaluate_run
+from lab.evaluation.metrics import RunResult, evaluate_run
 from lab.evaluation.run import RunData, RunMeta
+from lab.report.markdown import summary_table
 from protocol.calibration import CameraToRobot
 from protocol.pose import rotvec_to_matrix
 
@@ -112,3 +115,13 @@ def test_a_camera_axes_stage_is_measured_along_the_cameras_axes() -> None:
     assert lateral.mean_error_mm < 1e-3  # lateral error does not count in a depth stage
     assert robot_axes.mean_error_mm > 0.1  # on the robot's z it would (R tilts the camera)
     assert np.allclose(paths.truth_mm, (_path(paths.t_s) - _path(paths.t_s[:1])) @ R, atol=0.01)
+
+
+def test_the_summary_shows_runs_without_a_position_instead_of_hiding_them() -> None:
+    good = _run(offset_robot_mm=(0, 0, 1.0), run_id="good")
+    lost = replace(_run(run_id="lost"), track_valid=np.zeros(len(good.track_t_s), bool))
+    results = [RunResult(r.meta, *evaluate_run(r, CAL)) for r in (good, lost)]
+    (row,) = summary_table(results)[2:]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[3] == "2 (1)" and cells[4] == "50%"  # two runs, one with a position
+    assert float(cells[5]) == pytest.approx(results[0].metrics.mean_error_mm, abs=1e-3)
