@@ -3,9 +3,10 @@
 For each phantom (tissue, 3D print) and stage (xy, xyz) it renders 4 s random trajectories at
 80 mm/s (and a 50 mm/s control) with blur and noise on, behind the protocol's virtual mask, tracks
 them with Tracker3D (LKTracker + EpipolarMatcher, by default a 3x3 grid in the centre template)
-and prints per seed: the paper's mean 3D error (robot frame, moved axes, over the frames with a
-position), the frames where the temporal tracker lost points, where it lost all of them, how
-many points it re-found, the frames without a position and the fewest inliers.
+and prints per seed: the paper's mean 3D error (over the moved camera axes, which the stages move
+along, and the frames with a position), the frames where the temporal tracker lost points, where
+it lost all of them, how many points it re-found, the frames without a position and the fewest
+inliers.
 
     .venv/bin/python benchmarks/tracking_fast.py [--seeds 1-8] [--control-seeds 1-3]
         [--phantoms tissue,print3d] [--stages xy,xyz] [--no-mask] [--stride N] [--grid N]
@@ -29,6 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from lab.evaluation.metrics import path_errors_mm
 from mocks.world import StereoWorld, WorldConfig
 from protocol.plan import VirtualMask
 from protocol.records import FrameMeta, StereoFrame
@@ -77,7 +79,11 @@ def render_scene(
 ) -> Scene:
     """Render (or load from `cache`) one trajectory's frames; grey images, as the tracker sees."""
     world = _world(phantom)
-    spec = TrajectorySpec(stage=stage, speed_mm_s=speed_mm_s, duration_s=DURATION_S, seed=seed)
+    R_robot_cam = np.asarray(world.truth.T_robot_cam)[:3, :3]
+    spec = TrajectorySpec(
+        stage=stage, speed_mm_s=speed_mm_s, duration_s=DURATION_S, seed=seed,
+        R_robot_cam=tuple(tuple(float(v) for v in row) for row in R_robot_cam),
+    )  # fmt: skip
     traj = generate_trajectory(spec)
     pose_at = partial(traj.pose_at, world.home_pose)
 
@@ -130,16 +136,6 @@ class CountingTracker:
         return self.inner.flush()
 
 
-def paper_error_mm(
-    tracked: np.ndarray, truth: np.ndarray, T_robot_cam: np.ndarray, axes: tuple[int, ...]
-) -> float:
-    """Initial positions subtracted, robot frame, mean Euclidean error over the moved axes
-    (frames without a position left out; they are counted separately)."""
-    R = np.asarray(T_robot_cam)[:3, :3]
-    d = ((tracked - tracked[0]) - (truth - truth[0])) @ R.T
-    return float(np.nanmean(np.linalg.norm(d[:, list(axes)], axis=1)))
-
-
 def track(
     scene: Scene, window_px: tuple[int, int] | None, stride: int = 1, grid: int = 3
 ) -> dict[str, float]:
@@ -157,12 +153,10 @@ def track(
     elapsed = time.perf_counter() - t0
     tracked = np.array([s.position_mm for s in samples])
     valid = np.all(np.isfinite(tracked), axis=1)
-    err = paper_error_mm(
-        np.where(valid[:, None], tracked, np.nan),
-        scene.truth_cam_mm[fed],
-        scene.world.truth.T_robot_cam,
-        scene.axes,
+    errors = path_errors_mm(
+        np.where(valid[:, None], tracked, np.nan), scene.truth_cam_mm[fed], scene.axes
     )
+    err = float(np.nanmean(errors))  # frames without a position are counted separately
     return {
         "error_mm": err,
         "invalid": float(np.count_nonzero(~valid)),

@@ -39,10 +39,20 @@ class RunMetrics:
         return asdict(self)
 
 
+def path_errors_mm(
+    tracked_mm: np.ndarray, truth_mm: np.ndarray, axes: tuple[int, ...]
+) -> np.ndarray:
+    """The paper's per-frame error: both (N, 3) paths made relative to their first sample, the
+    Euclidean distance between them over `axes` (NaN where a tracked row is NaN)."""
+    diff = (tracked_mm - tracked_mm[0]) - (truth_mm - truth_mm[0])
+    return np.linalg.norm(diff[:, list(axes)], axis=1)
+
+
 def errors_mm(paths: AlignedPaths, axes: tuple[int, ...]) -> np.ndarray:
     """Per-frame Euclidean distance between tracked and true displacement over `axes`."""
-    diff = paths.tracked_mm[:, list(axes)] - paths.truth_mm[:, list(axes)]
-    return np.linalg.norm(diff, axis=1)
+    if len(paths.t_s) == 0:
+        return np.zeros(0)
+    return path_errors_mm(paths.tracked_mm, paths.truth_mm, axes)
 
 
 def compute_metrics(

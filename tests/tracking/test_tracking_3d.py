@@ -35,7 +35,7 @@ def _classical(seq: Sequence, **kw: object) -> Tracker3D:
 
 def _error(seq: Sequence, samples: list[TrackSample]) -> float:
     tracked = np.array([s.position_mm for s in samples])
-    return paper_error_mm(tracked, seq.truth_cam_mm, seq.world.truth.T_robot_cam, seq.axes)
+    return paper_error_mm(tracked, seq.truth_cam_mm, seq.axes)
 
 
 @pytest.mark.slow

@@ -128,7 +128,7 @@ def test_track_on_a_rendered_sequence(tmp_path: Path) -> None:
     assert [int(r["frame"]) for r in rows] == list(range(10))
     tracked = np.array([[float(r[k]) for k in ("x_mm", "y_mm", "z_mm")] for r in rows])
     truth = seq.truth_cam_mm[:10]
-    assert paper_error_mm(tracked, truth, seq.world.truth.T_robot_cam, seq.axes) < 0.5
+    assert paper_error_mm(tracked, truth, seq.axes) < 0.5
     res = _track(
         folder, tmp_path / "stereo.yaml", tmp_path / "t2.csv", "--trackable", "--grid", "2"
     )

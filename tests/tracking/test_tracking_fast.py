@@ -32,7 +32,7 @@ def _track(seq: Sequence, window_px: tuple[int, int] | None = None) -> list[Trac
 
 def _error(seq: Sequence, samples: list[TrackSample]) -> float:
     tracked = np.array([s.position_mm for s in samples])
-    return paper_error_mm(tracked, seq.truth_cam_mm, seq.world.truth.T_robot_cam, seq.axes)
+    return paper_error_mm(tracked, seq.truth_cam_mm, seq.axes)
 
 
 @pytest.mark.slow

@@ -8,9 +8,10 @@ from functools import lru_cache, partial
 import cv2
 import numpy as np
 
+from lab.evaluation.metrics import path_errors_mm
 from mocks.world import StereoWorld, WorldConfig
 from protocol.records import FrameMeta, StereoFrame
-from protocol.trajectory import STAGE_AXES, TrajectorySpec, generate_trajectory
+from protocol.trajectory import STAGE_AXES, Rotation, TrajectorySpec, generate_trajectory
 
 FPS = 30.0
 
@@ -75,13 +76,23 @@ def world(phantom: str = "tissue") -> StereoWorld:
     return StereoWorld(WorldConfig(phantom=phantom, seed=0, blur=True, noise_sigma=2.0))
 
 
+def camera_axes(w: StereoWorld) -> Rotation:
+    """The camera's axes in the robot frame, from the world's true camera-to-robot transform:
+    the stages move along them, as in the lab's protocol."""
+    R = np.asarray(w.truth.T_robot_cam)[:3, :3]
+    return tuple(tuple(float(v) for v in row) for row in R)  # type: ignore[return-value]
+
+
 @lru_cache(maxsize=8)
 def sequence(
     stage: str, speed_mm_s: float, duration_s: float, phantom: str = "tissue", seed: int = 1
 ) -> Sequence:
     """Frames at 30 FPS along a random trajectory of the stage (cached per argument set)."""
     w = world(phantom)
-    spec = TrajectorySpec(stage=stage, speed_mm_s=speed_mm_s, duration_s=duration_s, seed=seed)
+    spec = TrajectorySpec(
+        stage=stage, speed_mm_s=speed_mm_s, duration_s=duration_s, seed=seed,
+        R_robot_cam=camera_axes(w),
+    )  # fmt: skip
     traj = generate_trajectory(spec)
     pose_at = partial(traj.pose_at, w.home_pose)
 
@@ -95,14 +106,8 @@ def sequence(
 
 
 def paper_error_mm(
-    tracked_cam_mm: np.ndarray,
-    truth_cam_mm: np.ndarray,
-    T_robot_cam: np.ndarray,
-    axes: tuple[int, ...],
+    tracked_cam_mm: np.ndarray, truth_cam_mm: np.ndarray, axes: tuple[int, ...]
 ) -> float:
-    """The paper's metric: subtract initial positions, map into the robot frame, mean Euclidean
-    distance over the moved axes."""
-    R = np.asarray(T_robot_cam)[:3, :3]
-    d_track = (tracked_cam_mm - tracked_cam_mm[0]) @ R.T
-    d_true = (truth_cam_mm - truth_cam_mm[0]) @ R.T
-    return float(np.mean(np.linalg.norm((d_track - d_true)[:, list(axes)], axis=1)))
+    """The paper's metric on camera-frame paths: initial positions subtracted, mean Euclidean
+    distance over the moved camera axes (the scenes move along the camera's axes)."""
+    return float(np.mean(path_errors_mm(tracked_cam_mm, truth_cam_mm, axes)))
