@@ -202,15 +202,26 @@ def _split_indices(observations: Sequence[PoseObservation]) -> tuple[np.ndarray,
 OUTLIER_FLOOR_MM = 0.5
 
 
+def _flat(points: np.ndarray) -> bool:
+    """Whether points lie (nearly) in a plane or on a line: an affine fitted to them is free
+    across it, and would fit any points there exactly."""
+    singular = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+    return bool(singular[2] < 1e-3 * singular[0])
+
+
 def _least_median_affine(
     cam: np.ndarray, robot: np.ndarray, trials: int = 300, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
     """The affine fit of random 6-pose subsets with the smallest median residual (LMedS):
-    one wild observation cannot drag it, unlike a least-squares fit on all poses."""
+    one wild observation cannot drag it, unlike a least-squares fit on all poses. Flat subsets
+    are skipped: on a small, exact pose set (one grid layer of six poses) their fit is exact on
+    more than half the poses and would win."""
     rng = np.random.default_rng(seed)
     best, best_score = fit_affine(cam, robot, None), np.inf
     for _ in range(trials):
         pick = rng.choice(len(cam), size=6, replace=False)
+        if _flat(cam[pick]):
+            continue
         M, offset = fit_affine(cam[pick], robot[pick], None)
         score = float(np.median(point_residuals_mm(M, cam, robot, None, offset)))
         if score < best_score:

@@ -75,3 +75,22 @@ def test_a_bad_held_out_pose_counts_in_the_held_out_residual() -> None:
     assert all(o.ok for o in result.observations)  # nothing held out is screened away
     held = result.affine.held_out
     assert held is not None and held.max_mm > 0.9  # the 1 mm error shows in the figure
+
+
+def test_a_small_clean_pose_set_loses_no_pose_to_a_flat_screening_fit() -> None:
+    # 12 poses in two layers of six (the end-to-end tests' set): six poses of one plane fit
+    # any affine exactly across it, so a screening fit on them would flag the other layer
+    grid = np.array(
+        [(x, y, z) for z in (287.5, 312.5) for y in (-12.5, 12.5) for x in (387.5, 400, 412.5)]
+    )
+    R = rotvec_to_matrix(np.array([0.3, -2.5, 0.4]))
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        cam = (grid - [400.0, 0.0, 400.0]) @ R + rng.normal(0, 0.003, grid.shape)
+        observations = [
+            PoseObservation(i, Pose.from_position(p), Pose.from_position(p), c, 20)
+            for i, (p, c) in enumerate(zip(grid, cam, strict=True))
+        ]
+        result = fit_observations(observations, [7, 9])
+        assert all(o.ok for o in result.observations), [o.reason for o in result.observations]
+        assert result.affine.held_out is not None and result.affine.held_out.max_mm < 0.05
