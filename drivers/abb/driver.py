@@ -3,6 +3,11 @@
 It talks to the StereotapLab RAPID module (drivers/abb/rapid/): PERS data carry the command and
 its arguments, `st_ack` acknowledges, the DO `stop_egm` ends an EGM session. Every target and every
 streamed setpoint passes the MotionGuard first; every exit path leaves the robot stopped.
+
+A stop leaves the program pointer inside the interrupted MoveL or EGM session and `st_cmd` set, and
+a start with regain/continue would resume it without the guard. So RAPID is only ever started by
+`_start_rapid`, from main (resetpp) with `st_cmd` cleared and read back as 0, and stop() does the
+same reset as soon as RAPID has stopped.
 """
 
 from __future__ import annotations
@@ -27,8 +32,10 @@ from protocol.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
 
-CMD_MOVEL, CMD_EGM_POSE = 1, 3
+CMD_IDLE, CMD_MOVEL, CMD_EGM_POSE = 0, 1, 3
 STOP_EGM_SIGNAL = "Local/DRV_1/stop_egm"
+_STOPPED_WAIT_S = 2.0  # how long stop() waits for RAPID to report "stopped" before resetting PP
+_IDLE_WAIT_S = 1.0  # how long a new command waits for the module to clear the previous st_cmd
 _SETTLE_S = 0.2  # keep streaming the final setpoint this long after the trajectory ends
 PREROLL_S = 0.6  # hold the start point while EGM ramps in (the profile's ramp time is 0.5 s)
 
@@ -55,7 +62,8 @@ class AbbRobot:
 
     # --- connection ---------------------------------------------------------------------------
     def connect(self) -> None:
-        """Log in over RWS, check motors/mode and the RAPID module, start it, open the EGM port."""
+        """Log in over RWS, check motors/mode and the RAPID module, (re)start it from main with no
+        command pending, open the EGM port."""
         cfg = self.config
         if cfg.rws_version != 1:
             raise ConfigError(
@@ -81,8 +89,12 @@ class AbbRobot:
                 raise RobotNotReady(
                     f"the StereotapLab RAPID module is not loaded in {cfg.task}: {err}"
                 ) from None
-            if rws.execution() != "running":
-                rws.start()
+            if rws.execution() == "running":
+                # Whatever runs now was not commanded by this session: start over from main.
+                log.info("RAPID is running: stopping it to restart from main with no command")
+                rws.stop()
+                self._wait_stopped()
+            self._start_rapid()
             self._egm = EgmClient(cfg.egm_port, self._egm_bind_host)
         except BaseException:
             self._rws = None
@@ -91,15 +103,25 @@ class AbbRobot:
         log.info("ABB robot ready at %s (EGM port %d)", cfg.host, self._egm.port)
 
     def close(self) -> None:
-        """Stop, log out and close the EGM socket."""
-        if self._rws is not None:
-            if self._streaming:
+        """Stop (while streaming), log out and close the EGM socket.
+
+        The logout and the socket close happen even when the stop fails; that failure is logged,
+        not raised, so that it cannot replace the error that led to the close.
+        """
+        rws, egm = self._rws, self._egm
+        try:
+            if rws is not None and self._streaming:
                 self.stop()
-            self._rws.close()
-            self._rws = None
-        if self._egm is not None:
-            self._egm.close()
-            self._egm = None
+        except Exception:
+            log.exception("stopping the ABB robot while closing failed (releasing it regardless)")
+        finally:
+            self._rws, self._egm, self._streaming = None, None, False
+            try:
+                if rws is not None:
+                    rws.close()
+            finally:
+                if egm is not None:
+                    egm.close()
 
     def __enter__(self) -> AbbRobot:
         self.connect()
@@ -134,8 +156,43 @@ class AbbRobot:
     def _prepare_motion(self) -> None:
         state = self.state()
         self._require_ready(state)
-        if not state.program_running:
-            self.rws.start()
+        if state.program_running:
+            self._require_idle()
+        else:
+            self._start_rapid()
+
+    def _pending_command(self) -> int:
+        return int(rd.numbers(self.rws.get_variable("st_cmd"))[0])
+
+    def _require_idle(self) -> None:
+        """Refuse a new command while the module still has one (running or left by a stop)."""
+        end = time.monotonic() + _IDLE_WAIT_S
+        while (pending := self._pending_command()) != CMD_IDLE:
+            if time.monotonic() > end:
+                raise RobotError(f"the controller still has command {pending} (st_cmd): not moving")
+            time.sleep(0.02)
+
+    def _wait_stopped(self) -> None:
+        end = time.monotonic() + _STOPPED_WAIT_S
+        while self.rws.execution() == "running":
+            if time.monotonic() > end:
+                raise RobotError(f"RAPID still runs {_STOPPED_WAIT_S:.0f} s after a stop request")
+            time.sleep(0.02)
+
+    def _reset_program(self) -> None:
+        """PP to main, then st_cmd = 0: no start (ours, or the pendant's) can resume a stopped
+        command. RAPID must be stopped."""
+        rws = self.rws
+        rws.resetpp()
+        rws.set_variable("st_cmd", rd.num(CMD_IDLE))
+
+    def _start_rapid(self) -> None:
+        """The one place RAPID is started: from main, with no command pending (read back)."""
+        self._reset_program()
+        pending = self._pending_command()
+        if pending != CMD_IDLE:
+            raise RobotError(f"st_cmd reads {pending} after clearing it: RAPID not started")
+        self.rws.start()
 
     def current_pose(self) -> RobotSample:
         """tool0 now (RWS robtarget), stamped on the host clock at the answer's arrival."""
@@ -174,7 +231,8 @@ class AbbRobot:
         self._command(CMD_MOVEL, timeout_s=dist / speed_mm_s + 10.0)
 
     def stop(self) -> None:
-        """End any EGM session and stop RAPID execution (the robot holds where it is)."""
+        """End any EGM session and stop RAPID execution (the robot holds where it is), then drop
+        the interrupted command (PP to main, st_cmd = 0) so that no later start resumes it."""
         rws = self.rws
         try:
             rws.set_signal(STOP_EGM_SIGNAL, 1)
@@ -183,6 +241,11 @@ class AbbRobot:
         rws.stop()
         self._streaming = False
         log.info("robot stopped")
+        try:
+            self._wait_stopped()
+            self._reset_program()
+        except RobotError as err:  # the next start resets it again, and will not start without
+            log.warning("robot stopped, but the stopped command is not cleared yet: %s", err)
 
     def follow(
         self, trajectory: Trajectory, on_sample: Callable[[RobotSample], None] | None = None
@@ -211,13 +274,28 @@ class AbbRobot:
             self._stream(egm, trajectory, v_mm_s, start, log_)
         except BaseException as err:
             log_.abort(time.monotonic(), f"interrupted: {type(err).__name__}: {err}")
-            self.stop()
+            self._stop_after_abort(log_)
             raise
         if log_.aborted:
-            self.stop()
+            self._stop_after_abort(log_)
         else:
-            self._end_session(log_)
+            try:
+                self._end_session(log_)
+            except BaseException as err:
+                log_.abort(time.monotonic(), f"ending the EGM session failed: {err!r}")
+                self._stop_after_abort(log_)
+                if not isinstance(err, Exception):
+                    raise
         return log_
+
+    def _stop_after_abort(self, log_: StreamLog) -> None:
+        """Stop after an abort; a failing stop is logged (and noted in the run's log), not raised,
+        so that the run's log and its abort reason still reach the caller."""
+        try:
+            self.stop()
+        except Exception as err:
+            log.error("could not stop the robot after the abort (%s): %s", log_.abort_reason, err)
+            log_.event(time.monotonic(), "stop_failed", f"{type(err).__name__}: {err}")
 
     def _stream(
         self, egm: EgmClient, traj: Trajectory, v_mm_s: np.ndarray, start: Pose, log_: StreamLog

@@ -41,6 +41,7 @@ class RwsClient(Protocol):
     def execution(self) -> str: ...
     def start(self) -> None: ...
     def stop(self) -> None: ...
+    def resetpp(self) -> None: ...
     def get_variable(self, name: str) -> str: ...
     def set_variable(self, name: str, literal: str) -> None: ...
     def get_signal(self, signal: str) -> float: ...
@@ -128,7 +129,10 @@ class Rws1Client:
         return self._state("rw/rapid/execution")["ctrlexecstate"]
 
     def start(self) -> None:
-        """Start RAPID execution from the current program pointer, cycle forever."""
+        """Start RAPID execution from the current program pointer, cycle forever.
+
+        regain/continue resumes an instruction that a stop interrupted; `resetpp` first to drop it.
+        """
         form = {
             "regain": "continue",
             "execmode": "continue",
@@ -142,6 +146,10 @@ class Rws1Client:
     def stop(self) -> None:
         """Stop RAPID execution (the robot stops on its path)."""
         self._request("POST", "rw/rapid/execution?action=stop", {"stopmode": "stop"})
+
+    def resetpp(self) -> None:
+        """Set the program pointer to main (RAPID must be stopped): a stopped instruction is dropped."""
+        self._request("POST", "rw/rapid/execution?action=resetpp")
 
     def get_variable(self, name: str) -> str:
         """A PERS value of the task, as a RAPID literal."""

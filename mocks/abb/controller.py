@@ -182,9 +182,13 @@ class MockIrc5:
         self._set_exec("stopped")
 
     def resetpp(self) -> None:
-        """PP to main: the next start begins main again (the module keeps no other state)."""
-        if self.exec_state == "running":
+        """PP to main: the next start begins main again, dropping a command stopped half-way.
+
+        PERS data keep their values, `st_cmd` included (as on the real controller).
+        """
+        if self.exec_state == "running" or self.program.running:
             raise RwsError(400, -1073442801, "cannot move PP while running")
+        self.program.reset_pp()
 
     def program_ended(self) -> None:
         """Called by the program thread when it leaves main."""

@@ -1,7 +1,11 @@
 """Python stand-in for drivers/abb/rapid/StereotapLab.mod: the same PERS data, signal and commands.
 
 `main` waits for `st_cmd`, runs it (1 MoveL, 2 MoveAbsJ, 3 EGM pose session, 4 EGM joint
-session), writes `st_error` on failure, bumps `st_ack` and clears `st_cmd`, exactly as the module.
+session), writes `st_error` on failure, clears `st_cmd` and bumps `st_ack`, exactly as the module.
+
+The program pointer is modelled as a real controller keeps it: a stop in the middle of a command
+leaves PP in that instruction, and the next start (regain/continue) resumes it, with the arguments
+it began with and whatever `st_cmd` says by then. Only PP to main (RWS resetpp) abandons it.
 """
 
 from __future__ import annotations
@@ -9,6 +13,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from typing import TYPE_CHECKING
 
@@ -55,14 +60,22 @@ class LabProgram:
         self._ctl = ctl
         self._halt = threading.Event()
         self._thread: threading.Thread | None = None
+        # The instruction PP stands in after a stop mid-command (None: PP waits for st_cmd).
+        self._pp: Callable[[], None] | None = None
+        self._pp_cmd = 0
 
     @property
     def running(self) -> bool:
         """True while the program thread runs."""
         return self._thread is not None and self._thread.is_alive()
 
+    @property
+    def pp_command(self) -> int:
+        """The command whose instruction PP stands in (0: PP waits for st_cmd)."""
+        return self._pp_cmd if self._pp is not None else 0
+
     def start(self) -> None:
-        """Start (or continue) the program."""
+        """Start, or continue from PP: a command stopped half-way resumes."""
         if self.running:
             return
         self._halt.clear()
@@ -76,6 +89,12 @@ class LabProgram:
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
 
+    def reset_pp(self) -> None:
+        """PP to main: a command stopped half-way is abandoned (the PERS data keep their values)."""
+        if self.running:
+            raise RuntimeError("cannot move PP while the program runs")
+        self._pp, self._pp_cmd = None, 0
+
     def _num(self, name: str) -> float:
         return float(rd.numbers(self._ctl.get_variable([self._ctl.task, name]))[0])
 
@@ -85,19 +104,24 @@ class LabProgram:
     def _main(self) -> None:
         try:
             while not self._halt.is_set():
-                if self._num("st_cmd") == 0:
+                if self._pp is None and self._num("st_cmd") == 0:
                     time.sleep(0.004)
                     continue
-                cmd = int(self._num("st_cmd"))
                 try:
-                    self._run(cmd)
+                    if self._pp is None:
+                        self._pp_cmd = int(self._num("st_cmd"))
+                        self._pp = self._instruction(self._pp_cmd)
+                    elif self._pp_cmd:
+                        log.info("mock RAPID: resuming command %d from PP", self._pp_cmd)
+                    self._pp()
                 except (RapidError, MotionHaltedError, kin.IkError, ValueError) as err:
                     if self._halt.is_set():
                         return  # stopped mid-instruction: PP stays, nothing is acknowledged
                     self._set("st_error", rd.string(str(err)))
                     self._ctl.add_elog(80001, "StereotapLab error", str(err))
-                self._set("st_ack", rd.num(self._num("st_ack") + 1))
+                self._pp, self._pp_cmd = None, 0
                 self._set("st_cmd", "0")
+                self._set("st_ack", rd.num(self._num("st_ack") + 1))
         finally:
             self._ctl.program_ended()
 
@@ -105,18 +129,21 @@ class LabProgram:
         v = rd.numbers(self._ctl.get_variable([self._ctl.task, "st_speed"]))
         return v[0], v[1]
 
-    def _run(self, cmd: int) -> None:
-        motion = self._ctl.motion
+    def _instruction(self, cmd: int) -> Callable[[], None]:
+        """The instruction `cmd` runs, its arguments read now (a resumed move keeps its target)."""
+        motion, task = self._ctl.motion, self._ctl.task
         if cmd == CMD_MOVEL:
-            pose, _ = rd.parse_robtarget(self._ctl.get_variable([self._ctl.task, "st_target"]))
-            motion.move_linear(pose.matrix(), *self._speed())
-        elif cmd == CMD_MOVEABSJ:
-            q = rd.parse_jointtarget(self._ctl.get_variable([self._ctl.task, "st_jtarget"]))
-            motion.move_abs_joint(np.deg2rad(q), self._speed()[0])
-        elif cmd in (CMD_EGM_POSE, CMD_EGM_JOINT):
-            self._egm_session("pose" if cmd == CMD_EGM_POSE else "joint")
-        else:
-            raise RapidError(f"unknown command {cmd}")
+            pose, _ = rd.parse_robtarget(self._ctl.get_variable([task, "st_target"]))
+            target, (v_tcp, v_ori) = pose.matrix(), self._speed()
+            return lambda: motion.move_linear(target, v_tcp, v_ori)
+        if cmd == CMD_MOVEABSJ:
+            q = np.deg2rad(rd.parse_jointtarget(self._ctl.get_variable([task, "st_jtarget"])))
+            v_tcp = self._speed()[0]
+            return lambda: motion.move_abs_joint(q, v_tcp)
+        if cmd in (CMD_EGM_POSE, CMD_EGM_JOINT):
+            mode = "pose" if cmd == CMD_EGM_POSE else "joint"
+            return lambda: self._egm_session(mode)
+        raise RapidError(f"unknown command {cmd}")
 
     def _egm_session(self, mode: str) -> None:
         ctl = self._ctl

@@ -158,16 +158,18 @@ class _Handler(BaseHTTPRequestHandler):
         )
 
     def _form(self) -> dict[str, list[str]]:
-        n = int(self.headers.get("Content-Length", "0") or 0)
-        raw = self.rfile.read(n) if n else b""
-        return parse_qs(raw.decode(), keep_blank_values=True)
+        return parse_qs(self._raw_body().decode(), keep_blank_values=True)
 
     def _raw_body(self) -> bytes:
-        n = int(self.headers.get("Content-Length", "0") or 0)
-        return self.rfile.read(n) if n else b""
+        """The request body, read once: left unread, it would be taken for the next request line."""
+        if self._body is None:
+            n = int(self.headers.get("Content-Length", "0") or 0)
+            self._body = self.rfile.read(n) if n else b""
+        return self._body
 
     def _dispatch(self) -> None:
         self.server.request_count += 1
+        self._body: bytes | None = None
         ctl = self.server.ctl
         try:
             if ctl.faults.http_503:
@@ -186,6 +188,7 @@ class _Handler(BaseHTTPRequestHandler):
                 return
             self._route(path, query, cookies)
         except RwsError as err:
+            self._raw_body()  # every error answer (503 fault, session limit, ...) drains the body
             self._error(err)
         except (BrokenPipeError, ConnectionResetError):
             pass

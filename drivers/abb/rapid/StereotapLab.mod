@@ -5,7 +5,9 @@ MODULE StereotapLab
     !   st_cmd 2: MoveAbsJ st_jtarget \NoEOffs, st_speed, fine, tool0
     !   st_cmd 3: EGM pose session (stream + guidance) until DO stop_egm = 1
     !   st_cmd 4: EGM joint session until DO stop_egm = 1
-    ! Errors are reported in st_error; st_ack is incremented after every command.
+    ! Errors are reported in st_error; after every command st_cmd is cleared, then st_ack incremented.
+    ! A stop leaves PP inside the command and st_cmd set: the PC sets PP to main (resetpp) and
+    ! clears st_cmd before every start, so a stopped MoveL or EGM session never resumes by itself.
 
     PERS num st_cmd := 0;
     PERS num st_ack := 0;
@@ -45,13 +47,13 @@ MODULE StereotapLab
             DEFAULT:
                 st_error := "unknown command " + NumToStr(st_cmd, 0);
             ENDTEST
-            st_ack := st_ack + 1;
             st_cmd := 0;
+            st_ack := st_ack + 1;
         ENDWHILE
     ERROR
+        ! TRYNEXT goes on after the failed instruction, so the loop clears st_cmd and acknowledges
+        ! once, after ENDTEST; doing it here too would acknowledge twice.
         st_error := "error " + NumToStr(ERRNO, 0) + " in main";
-        st_ack := st_ack + 1;
-        st_cmd := 0;
         TRYNEXT;
     ENDPROC
 
