@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from protocol.errors import ConfigError
 from tracking.classical import EpipolarMatcher, LKTracker
 from tracking.interfaces import PointTracker, StereoMatcher
 
@@ -40,14 +41,16 @@ def _cotracker(factory: str, options: dict[str, Any]) -> Any:
         raise BackendUnavailableError(f"the cotracker3 backend cannot be built: {err}") from err
 
 
-def _check(name: str) -> None:
+def check_backend(name: str) -> str:
+    """`name` if it is a known backend (a clear error before anything is built otherwise)."""
     if name not in BACKENDS:
-        raise ValueError(f"unknown tracking backend {name!r}; choose one of {', '.join(BACKENDS)}")
+        raise ConfigError(f"unknown tracking backend {name!r}; choose one of {', '.join(BACKENDS)}")
+    return name
 
 
 def make_point_tracker(name: str = "classical", **options: Any) -> PointTracker:
     """A temporal point tracker; `options` go to the backend's constructor."""
-    _check(name)
+    check_backend(name)
     if name == "classical":
         return LKTracker(**options)
     if name == "cotracker3":
@@ -61,7 +64,7 @@ def make_point_tracker(name: str = "classical", **options: Any) -> PointTracker:
 
 def make_stereo_matcher(name: str = "classical", **options: Any) -> StereoMatcher:
     """A stereo matcher; `options` go to the backend's constructor."""
-    _check(name)
+    check_backend(name)
     if name == "classical":
         return EpipolarMatcher(**options)
     if name == "cotracker3":
@@ -91,7 +94,7 @@ def build_backends(
     amp: str | None = None,
 ) -> Backends:
     """Both 2D trackers for backend `name`; "auto" resolves to cotracker3 or classical here."""
-    _check(name)
+    check_backend(name)
     if name == "auto":
         missing = [
             label

@@ -7,8 +7,15 @@ import logging
 import sys
 
 import typer
+from pydantic import ValidationError
 
+from drivers.cameras.errors import CameraError
+from drivers.robot import RobotError
+from drivers.sync import SyncBoxError
 from protocol.errors import ConfigError
+from tracking.backends import BackendUnavailableError
+
+log = logging.getLogger(__name__)
 
 app = typer.Typer(
     name="stereotap",
@@ -44,10 +51,39 @@ for _name in COMMAND_MODULES:
     importlib.import_module(_name).register(app)
 
 
+# What bad input, a bad path or a refused plan raises: exit 2. What a device or a missing model
+# raises (an unreachable or faulted robot, a camera without frames): exit 1.
+_INPUT_ERRORS: tuple[type[BaseException], ...] = (ConfigError, ValidationError, OSError)
+_DEVICE_ERRORS: tuple[type[BaseException], ...] = (
+    RobotError, CameraError, SyncBoxError, BackendUnavailableError,
+)  # fmt: skip
+
+
+def error_line(err: BaseException) -> str:
+    """One line for an error: pydantic's field list flattened, the rest as the error says."""
+    if isinstance(err, ValidationError):
+        fields = "; ".join(
+            f"{'.'.join(str(k) for k in e['loc']) or err.title}: {e['msg']}" for e in err.errors()
+        )
+        return f"{err.title}: {fields}"
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if isinstance(err, ConfigError | OSError) else f"{type(err).__name__}: {text}"
+
+
 def main() -> None:
-    """Entry point: run the app and turn known errors into one clear line and a non-zero exit."""
+    """Entry point: run the app and turn every error into one clear line and a non-zero exit
+    (the traceback is logged at DEBUG: rerun with --verbose to see it)."""
     try:
         app()
-    except ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
+    except _INPUT_ERRORS as err:
+        log.debug("traceback", exc_info=True)
+        print(f"error: {error_line(err)}", file=sys.stderr)
         sys.exit(2)
+    except _DEVICE_ERRORS as err:
+        log.debug("traceback", exc_info=True)
+        print(f"error: {error_line(err)}", file=sys.stderr)
+        sys.exit(1)
+    except Exception as err:  # a bug or an unforeseen failure: still one line, no traceback
+        log.debug("traceback", exc_info=True)
+        print(f"error: {error_line(err)} (rerun with --verbose for the traceback)", file=sys.stderr)
+        sys.exit(1)

@@ -9,6 +9,7 @@ import typer
 
 from lab.calibration.board import Board
 from lab.calibration.stereo import StereoCalibrationResult, calibrate_stereo_images
+from lab.cli.paths import writable_file
 
 
 def calibrate_stereo(
@@ -22,6 +23,7 @@ def calibrate_stereo(
 ) -> None:
     """Calibrate both cameras and the stereo pose; write the calibration and a summary beside it."""
     board = Board.parse(pattern, square)
+    writable_file(out)
     result = calibrate_stereo_images(
         images,
         board,

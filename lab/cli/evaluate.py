@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from lab.cli.paths import writable_dir
 from lab.evaluation.batch import load_and_evaluate
 from lab.evaluation.results import write_results_csv
 from lab.report.markdown import write_report
@@ -46,11 +48,16 @@ def evaluate(
     ] = False,
 ) -> None:
     """Measure tracked against robot paths; write results.csv, report.md and figures."""
+    if latency_s is not None and not (math.isfinite(latency_s) and abs(latency_s) <= 5.0):
+        raise ConfigError(f"--latency-s {latency_s}: must be a finite number of seconds, |s| <= 5")
+    writable_dir(out)
     cal_path = calibration or _find_calibration(dirs)
     cam_to_robot = CameraToRobot.load(cal_path)
     results, skipped = load_and_evaluate(dirs, cam_to_robot, latency_s, include_incomplete)
     for s in skipped:
         print(f"warning: skipped {s}")
+    if not results:
+        raise ConfigError("no run could be evaluated (see the skipped runs above)")
     write_results_csv(results, out / "results.csv")
     report = write_report(results, out, [cam_to_robot], skipped)
     applied = {r.metrics.video_latency_s for r in results}

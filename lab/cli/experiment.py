@@ -13,6 +13,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from lab.cli.calibration import print_stereo_result
+from lab.cli.paths import fresh_runs_dir, writable_dir, writable_file
 from lab.demo import run_demo
 from lab.experiment import run_plan
 from lab.rig import open_rig
@@ -20,6 +21,7 @@ from lab.session import calibrate_rig, calibrate_stereo_rig, evaluate_session
 from protocol.io import load_model
 from protocol.plan import ExperimentPlan
 from protocol.rig import RigConfig
+from tracking.backends import check_backend
 
 
 @contextmanager
@@ -57,6 +59,7 @@ def calibrate(
 ) -> None:
     """Run the 125-pose camera-to-robot calibration (checkerboard on the flange)."""
     config = load_model(RigConfig, rig_path)
+    writable_dir(out)
     with open_rig(config, _confirm) as rig, _bars() as bars:
         fit = calibrate_rig(rig, out, progress=bars("calibration"))
     held = fit.held_out
@@ -72,6 +75,7 @@ def calibrate_stereo_robot(
 ) -> None:
     """Stereo calibration with the robot tilting the flange checkerboard in front of the scope."""
     config = load_model(RigConfig, rig_path)
+    writable_file(out)
     with open_rig(config, _confirm) as rig, _bars() as bars:
         result = calibrate_stereo_rig(rig, out, views, progress=bars("stereo views"))
     print_stereo_result(result, str(out))
@@ -90,12 +94,12 @@ def run(
     """Execute the experiment plan on the rig, then evaluate it against the robot's ground truth."""
     config = load_model(RigConfig, rig_path)
     plan = load_model(ExperimentPlan, plan_path)
+    backend = check_backend(backend or config.tracking.backend)
+    fresh_runs_dir(out)
     with open_rig(config, _confirm) as rig:
         cam_to_robot = rig.camera_to_robot()
         with _bars() as bars:
-            outcomes = run_plan(
-                rig, plan, out, backend or config.tracking.backend, bars("runs"), cam_to_robot
-            )
+            outcomes = run_plan(rig, plan, out, backend, bars("runs"), cam_to_robot)
     evaluation = evaluate_session(out / "runs", cam_to_robot, out)
     aborted = [o for o in outcomes if o.status != "complete"]
     print(
@@ -112,6 +116,8 @@ def demo(
     backend: Annotated[str, typer.Option("--backend", help="tracking backend")] = "classical",
 ) -> None:
     """Calibrate and run the (reduced) protocol on the embedded mock rig; write the report."""
+    check_backend(backend)
+    fresh_runs_dir(out)
     with _bars() as bars:
         summary = run_demo(out, full, backend, progress=bars)
     print(json.dumps(summary, indent=2))

@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from lab.cli.paths import writable_dir
 from lab.recording.reader import RunReader
 from lab.recording.replay import retrack
 
@@ -17,6 +18,7 @@ def replay(
     backend: Annotated[str, typer.Option("--backend", "-b", help="tracking backend")] = "auto",
 ) -> None:
     """Re-track RUN's recorded frames with BACKEND; writes OUT/tracks.jsonl and OUT/retrack.json."""
+    writable_dir(out)
     reader = RunReader(run)
     if reader.status != "complete":
         print(f"note: {run} is {reader.status}; re-tracking the frames it holds")

@@ -42,15 +42,18 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
 
 
 def find_run_dirs(paths: list[Path]) -> list[Path]:
-    """Each path that is a run folder, or the run folders directly inside it."""
+    """Each path that is a run folder, or the run folders directly inside it (each once, however
+    often it is named)."""
     out: list[Path] = []
     for p in paths:
         if (p / MANIFEST).exists():
-            out.append(p)
+            found = [p]
         elif p.is_dir():
-            out.extend(sorted(d for d in p.iterdir() if (d / MANIFEST).exists()))
+            found = sorted(d for d in p.iterdir() if (d / MANIFEST).exists())
         else:
             raise ConfigError(f"{p}: not a run folder or a folder of runs")
+        seen = {d.resolve() for d in out}
+        out.extend(d for d in found if d.resolve() not in seen)
     return out
 
 
@@ -75,8 +78,10 @@ def load_run(run_dir: Path) -> RunData:
     run_dir = Path(run_dir)
     try:
         manifest = json.loads((run_dir / MANIFEST).read_text(encoding="utf-8"))
-    except (FileNotFoundError, json.JSONDecodeError) as err:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ConfigError(f"{run_dir / MANIFEST}: unreadable manifest: {err}") from None
+    if not isinstance(manifest, dict):
+        raise ConfigError(f"{run_dir / MANIFEST}: not a run manifest (a JSON object)")
     meta = _meta(manifest, run_dir)
     robot = [
         RobotSample(

@@ -83,3 +83,26 @@ def test_evaluate_command(tmp_path: Path) -> None:
     assert len(list(csv.DictReader((out / "results.csv").open()))) == 4
     estimated = CliRunner().invoke(app, ["evaluate", str(session), "--out", str(tmp_path / "e")])
     assert estimated.exit_code == 0 and "estimated latency" in estimated.output
+
+
+def test_evaluate_refuses_what_it_cannot_measure(tmp_path: Path) -> None:
+    session = tmp_path / "session"
+    CameraToRobot(kind="affine", T_robot_cam=np.column_stack([np.eye(3), [400, 0, 200]])).save(
+        session / "camera_to_robot.json"
+    )
+    _write_run(session / "a", "a", "z", 10.0, 0.5, "running")
+    (session / "b").mkdir()
+    (session / "b" / "manifest.json").write_text("[]")
+    out = tmp_path / "out"
+    runner = CliRunner()
+    nothing = runner.invoke(app, ["evaluate", str(session), "--out", str(out), "--latency-s", "0"])
+    assert nothing.exit_code != 0 and "no run could be evaluated" in str(nothing.exception)
+    assert "b (unreadable" in nothing.output  # a list, not a manifest: skipped, not a crash
+    bad = runner.invoke(app, ["evaluate", str(session), "--out", str(out), "--latency-s", "nan"])
+    assert bad.exit_code != 0 and "--latency-s nan" in str(bad.exception)
+    twice = runner.invoke(
+        app, ["evaluate", str(session / "a"), str(session), "--out", str(out),
+              "--latency-s", "0", "--include-incomplete"],
+    )  # fmt: skip
+    assert twice.exit_code == 0, twice.output
+    assert [r["run_id"] for r in csv.DictReader((out / "results.csv").open())] == ["a"]

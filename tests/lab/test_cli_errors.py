@@ -1,4 +1,6 @@
-"""Broken configs and plans stop the CLI before anything runs: exit 2, one line naming the field."""
+"""Broken configs and plans stop the CLI before anything runs: exit 2, one line naming the field.
+Every other failure is one line on stderr and a non-zero exit too, and output paths and backends
+are checked before any long work or motion starts."""
 
 from __future__ import annotations
 
@@ -6,7 +8,16 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import yaml
+
+import lab.cli.evaluate as evaluate_cli
+import lab.cli.experiment as experiment_cli
+from lab.cli import error_line, main
+from protocol.io import save_model
+from protocol.plan import ExperimentPlan
+from protocol.rig import RigConfig
+from protocol.trajectory import TrajectorySpec
 
 
 def _stereotap(*args: str) -> subprocess.CompletedProcess[str]:
@@ -49,3 +60,60 @@ def test_missing_calibration_is_a_clear_error(tmp_path: Path) -> None:
     assert result.returncode == 2
     assert "none.json: camera-to-robot calibration not found" in result.stderr
     assert not (tmp_path / "o" / "runs").exists()
+
+
+def _main(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], *args: str):
+    monkeypatch.setattr(sys, "argv", ["stereotap", *args])
+    with pytest.raises(SystemExit) as exit_info:
+        main()
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    return exit_info.value.code, err
+
+
+def test_an_unforeseen_failure_is_still_one_line(monkeypatch, capsys, tmp_path: Path) -> None:
+    def boom(*_args, **_kw):
+        raise RuntimeError("boom\nsecond line")
+
+    monkeypatch.setattr(evaluate_cli, "load_and_evaluate", boom)
+    (tmp_path / "camera_to_robot.json").write_text("{}")
+    code, err = _main(monkeypatch, capsys, "evaluate", str(tmp_path), "--out", str(tmp_path / "o"),
+                      "--calibration", str(tmp_path / "missing.json"))  # fmt: skip
+    assert code == 2 and "missing.json" in err  # a missing file: bad input
+    monkeypatch.setattr(evaluate_cli.CameraToRobot, "load", classmethod(lambda cls, p: None))
+    code, err = _main(monkeypatch, capsys, "evaluate", str(tmp_path), "--out", str(tmp_path / "o"))
+    assert (
+        code == 1
+        and err == "error: RuntimeError: boom second line (rerun with --verbose for the traceback)"
+    )
+
+
+def test_bad_output_paths_and_backends_are_refused_before_the_rig_opens(
+    monkeypatch, capsys, tmp_path: Path
+) -> None:
+    def no_rig(*_args, **_kw):
+        raise AssertionError("the rig must not be opened")
+
+    monkeypatch.setattr(experiment_cli, "open_rig", no_rig)
+    rig, plan = tmp_path / "rig.yaml", tmp_path / "plan.yaml"
+    save_model(RigConfig(rig="mock"), rig)
+    save_model(ExperimentPlan(), plan)
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    code, err = _main(monkeypatch, capsys, "calibrate-stereo-robot", "--rig", str(rig),
+                      "--out", str(blocker / "stereo.yaml"))  # fmt: skip
+    assert code == 2 and "exists and is not a folder" in err
+    code, err = _main(monkeypatch, capsys, "run", "--rig", str(rig), "--plan", str(plan),
+                      "--out", str(tmp_path / "s"), "--backend", "foo")  # fmt: skip
+    assert code == 2 and "unknown tracking backend 'foo'" in err
+    (tmp_path / "s" / "runs" / "old-run").mkdir(parents=True)
+    code, err = _main(monkeypatch, capsys, "run", "--rig", str(rig), "--plan", str(plan),
+                      "--out", str(tmp_path / "s"))  # fmt: skip
+    assert code == 2 and "already holds runs" in err
+
+
+def test_validation_errors_are_flattened_to_one_line() -> None:
+    with pytest.raises(ValueError) as info:
+        TrajectorySpec(speed_mm_s=1000.0, duration_s=-1.0)
+    line = error_line(info.value)
+    assert "\n" not in line and "speed_mm_s" in line and "duration_s" in line

@@ -1,0 +1,39 @@
+"""Output paths checked before long work starts, so that nothing is lost at the end to a typo."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from protocol.errors import ConfigError
+
+
+def writable_dir(path: Path) -> Path:
+    """Create `path` (and its parents) if needed and check that files can be written into it."""
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{path}: exists and is not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot create the output folder ({err.strerror})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ConfigError(f"{path}: the output folder is not writable")
+    return path
+
+
+def writable_file(path: Path) -> Path:
+    """Check that `path` can be written (its folder created if needed); nothing is written yet."""
+    if path.is_dir():
+        raise ConfigError(f"{path}: is a folder, not a file to write")
+    writable_dir(path.parent)
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ConfigError(f"{path}: exists and is not writable")
+    return path
+
+
+def fresh_runs_dir(out: Path) -> Path:
+    """`out/runs` for a new session: refused where it already holds runs (nothing is overwritten)."""
+    runs = writable_dir(out) / "runs"
+    if runs.is_dir() and any(runs.iterdir()):
+        raise ConfigError(f"{runs}: already holds runs; choose a new --out folder")
+    return runs
