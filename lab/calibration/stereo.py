@@ -190,7 +190,13 @@ def calibrate_stereo(
 
     A view is rejected when the board is missing from either image, or when its reprojection RMS
     exceeds `max_view_rms_px` or `outlier_factor` times the median; the fit is then repeated.
+    Where rejecting would leave fewer than `min_views` and views above `max_view_rms_px` remain,
+    the calibration is refused (a wrong pattern or square size looks like that).
     """
+    if not (np.isfinite(max_view_rms_px) and max_view_rms_px > 0):
+        raise ConfigError(
+            f"max_view_rms_px must be a positive number of pixels, got {max_view_rms_px}"
+        )
     reports: dict[str, ViewReport] = {}
     usable = []
     for v in views:
@@ -226,6 +232,14 @@ def calibrate_stereo(
                 )  # fmt: skip
         usable = [v for v, b in zip(usable, bad, strict=True) if not b]
         log.info("rejected %d outlier views, refitting with %d", int(bad.sum()), len(usable))
+    over = worst > max_view_rms_px
+    if over.any():
+        raise ConfigError(
+            f"{int(over.sum())} of the {len(usable)} remaining views reproject worse than "
+            f"{max_view_rms_px:g} px (worst {worst.max():.2f} px, overall RMS "
+            f"{calibration.rms_px:.2f} px) and too few would be left without them; check the "
+            "pattern (inner corners, COLSxROWS), the square size and the image pairs"
+        )
     for v, rms in zip(usable, per_view, strict=True):
         reports[v.name] = ViewReport(v.name, True, float(rms[0]), float(rms[1]))
     log.info(

@@ -12,6 +12,7 @@ from pydantic import ValidationError
 from drivers.cameras.errors import CameraError
 from drivers.robot import RobotError
 from drivers.sync import SyncBoxError
+from lab.experiment import PlanRejectedError
 from protocol.errors import ConfigError
 from tracking.backends import BackendUnavailableError
 
@@ -53,7 +54,9 @@ for _name in COMMAND_MODULES:
 
 # What bad input, a bad path or a refused plan raises: exit 2. What a device or a missing model
 # raises (an unreachable or faulted robot, a camera without frames): exit 1.
-_INPUT_ERRORS: tuple[type[BaseException], ...] = (ConfigError, ValidationError, OSError)
+_INPUT_ERRORS: tuple[type[BaseException], ...] = (
+    ConfigError, ValidationError, PlanRejectedError, OSError,
+)  # fmt: skip
 _DEVICE_ERRORS: tuple[type[BaseException], ...] = (
     RobotError, CameraError, SyncBoxError, BackendUnavailableError,
 )  # fmt: skip

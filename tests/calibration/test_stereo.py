@@ -79,6 +79,12 @@ def test_outlier_view_is_rejected() -> None:
     bad = [v for v in result.views if not v.used]
     assert [v.name for v in bad] == ["v5"] and "outlier" in bad[0].reason
     assert abs(result.calibration.baseline_mm - 5.0) < 0.1
+    smeared = [StereoView(v.name, v.left_px + rng.normal(0, 3.0, v.left_px.shape), v.right_px)
+               for v in views]  # fmt: skip
+    with pytest.raises(ConfigError, match=r"reproject worse than 1 px.*check the pattern"):
+        calibrate_stereo(smeared, BOARD, TRUE.image_size)  # every view smeared: refused
+    with pytest.raises(ConfigError, match="max_view_rms_px must be a positive"):
+        calibrate_stereo(views, BOARD, TRUE.image_size, max_view_rms_px=float("nan"))
 
 
 def test_missing_partner_is_an_error(tmp_path: Path) -> None:
