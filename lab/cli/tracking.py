@@ -147,7 +147,12 @@ def stereo_match(
     ] = False,
     max_disparity: Annotated[
         float | None,
-        typer.Option("--max-disparity", help="classical only: largest disparity searched (px)"),
+        typer.Option(
+            "--max-disparity",
+            min=1.0,
+            max=4096.0,
+            help="classical only: largest disparity searched (px)",
+        ),
     ] = None,
     method: Annotated[
         str,
@@ -241,16 +246,21 @@ def track(
         Path | None, typer.Option("--points", help="CSV x,y raw left query points")
     ] = None,
     grid: Annotated[
-        int, typer.Option("--grid", help="n for an n x n grid in the centre template")
+        int,
+        typer.Option("--grid", min=1, max=20, help="n for an n x n grid in the centre template"),
     ] = 3,
-    template_px: Annotated[int, typer.Option("--template-px", help="centre template side")] = 100,
+    template_px: Annotated[
+        int, typer.Option("--template-px", min=4, max=1000, help="centre template side")
+    ] = 100,
     trackable: Annotated[
         bool,
         typer.Option(
             "--trackable", help="the n*n strongest Shi-Tomasi corners instead of a uniform grid"
         ),
     ] = False,
-    fps: Annotated[float, typer.Option("--fps", help="frame rate of an image folder")] = 30.0,
+    fps: Annotated[
+        float, typer.Option("--fps", min=0.1, max=1000.0, help="frame rate of an image folder")
+    ] = 30.0,
     backend: Annotated[str, typer.Option("--backend", help=_BACKEND_HELP)] = "classical",
 ) -> None:
     """3D track of a stereo sequence: median query-point position per frame."""
