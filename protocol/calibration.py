@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -14,6 +14,29 @@ from protocol.errors import ConfigError
 from protocol.io import atomic_write_text, model_from_mapping
 
 Matrix = list[list[float]]
+
+
+def _read_file_storage(fs: Any, path: Path) -> dict[str, object]:
+    """The stereo calibration's fields from an open cv2.FileStorage (released afterwards)."""
+    try:
+        if not fs.isOpened() or not fs.root().isMap():
+            raise ConfigError(f"{path}: not an OpenCV FileStorage file with named entries")
+        data: dict[str, object] = {}
+        for key in ("K1", "D1", "K2", "D2", "R", "T"):
+            node = fs.getNode(key)
+            if node.empty():
+                raise ConfigError(f"{path}: {key}: missing")
+            data[key] = node.mat()
+        data["image_size"] = (
+            int(fs.getNode("image_width").real()),
+            int(fs.getNode("image_height").real()),
+        )
+        rms = fs.getNode("rms_px")
+        if not rms.empty():
+            data["rms_px"] = rms.real()
+        return data
+    finally:
+        fs.release()
 
 
 def nearest_rotation(A: np.ndarray) -> np.ndarray:
@@ -71,6 +94,13 @@ class StereoCalibration(BaseModel):
             raise ValueError("width and height must be positive")
         return v
 
+    @field_validator("T")
+    @classmethod
+    def _baseline(cls, v: list[float]) -> list[float]:
+        if not np.all(np.isfinite(v)) or float(np.linalg.norm(v)) < 1e-6:
+            raise ValueError("the stereo baseline (|T|) must be finite and non-zero")
+        return v
+
     def arrays(self) -> dict[str, np.ndarray]:
         """The calibration as float64 numpy arrays keyed K1, D1, K2, D2, R, T."""
         return {
@@ -108,6 +138,8 @@ class StereoCalibration(BaseModel):
         path = Path(path)
         if not path.exists():
             raise ConfigError(f"{path}: stereo calibration file not found")
+        if not path.is_file():
+            raise ConfigError(f"{path}: not a file")
         if path.suffix.lower() == ".json":
             try:
                 data = json.loads(path.read_text(encoding="utf-8"))
@@ -116,25 +148,11 @@ class StereoCalibration(BaseModel):
             return model_from_mapping(cls, data, str(path))
         import cv2
 
-        try:
-            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-        except cv2.error as err:
-            raise ConfigError(f"{path}: not an OpenCV FileStorage file: {err}") from None
-        data: dict[str, object] = {}
-        for key in ("K1", "D1", "K2", "D2", "R", "T"):
-            node = fs.getNode(key)
-            if node.empty():
-                fs.release()
-                raise ConfigError(f"{path}: {key}: missing")
-            data[key] = node.mat()
-        data["image_size"] = (
-            int(fs.getNode("image_width").real()),
-            int(fs.getNode("image_height").real()),
-        )
-        rms = fs.getNode("rms_px")
-        if not rms.empty():
-            data["rms_px"] = rms.real()
-        fs.release()
+        try:  # OpenCV reports a file it cannot parse as cv2.error or as a SystemError
+            data = _read_file_storage(cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ), path)
+        except (cv2.error, SystemError) as err:
+            reason = " ".join(str(err).split())[:200]
+            raise ConfigError(f"{path}: not an OpenCV FileStorage file ({reason})") from None
         return model_from_mapping(cls, data, str(path))
 
 

@@ -154,3 +154,20 @@ def test_camera_stage_axes_need_the_cameras_orientation() -> None:
         ExperimentPlan().runs((400.0, 0.0, 300.0))
     runs = ExperimentPlan(stage_axes="robot").runs((400.0, 0.0, 300.0), R_ROBOT_CAM)
     assert all(r.trajectory.R_robot_cam is None for r in runs)
+
+
+def test_unreadable_stereo_calibrations_are_clear_errors(tmp_path: Path) -> None:
+    plain = tmp_path / "plain.yaml"
+    plain.write_text("K1: [1, 2]\nfoo: bar\n")  # YAML, but not OpenCV's FileStorage
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("")
+    for path in (plain, empty, tmp_path):
+        with pytest.raises(ConfigError, match=r"not an OpenCV FileStorage file|not a file"):
+            StereoCalibration.load(path)
+
+
+def test_a_zero_baseline_is_refused() -> None:
+    eye = np.eye(3).tolist()
+    with pytest.raises(ValueError, match="baseline"):
+        StereoCalibration(K1=eye, D1=[0] * 5, K2=eye, D2=[0] * 5, R=eye, T=[0, 0, 0],
+                          image_size=(64, 48))  # fmt: skip
