@@ -4,14 +4,12 @@ rig from its config."""
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from lab.cli.bars import progress_bars
 from lab.cli.calibration import print_stereo_result
 from lab.cli.paths import fresh_runs_dir, writable_dir, writable_file
 from lab.demo import run_demo
@@ -22,29 +20,6 @@ from protocol.io import load_model
 from protocol.plan import ExperimentPlan
 from protocol.rig import RigConfig
 from tracking.backends import check_backend
-
-
-@contextmanager
-def _bars() -> Iterator[Callable[[str], Callable[[int, int, str], None]]]:
-    """A rich progress display; yields a factory of per-task callbacks."""
-    columns = (
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TextColumn("{task.fields[label]}"),
-    )
-    with Progress(*columns, transient=False) as bars:
-
-        def factory(name: str) -> Callable[[int, int, str], None]:
-            task = bars.add_task(name, total=None, label="")
-
-            def update(done: int, total: int, label: str) -> None:
-                bars.update(task, completed=done, total=total, label=label)
-
-            return update
-
-        yield factory
 
 
 def _confirm(message: str) -> bool:
@@ -60,7 +35,7 @@ def calibrate(
     """Run the 125-pose camera-to-robot calibration (checkerboard on the flange)."""
     config = load_model(RigConfig, rig_path)
     writable_dir(out)
-    with open_rig(config, _confirm) as rig, _bars() as bars:
+    with open_rig(config, _confirm) as rig, progress_bars() as bars:
         fit = calibrate_rig(rig, out, progress=bars("calibration"))
     held = fit.held_out
     if held is not None:
@@ -76,7 +51,7 @@ def calibrate_stereo_robot(
     """Stereo calibration with the robot tilting the flange checkerboard in front of the scope."""
     config = load_model(RigConfig, rig_path)
     writable_file(out)
-    with open_rig(config, _confirm) as rig, _bars() as bars:
+    with open_rig(config, _confirm) as rig, progress_bars() as bars:
         result = calibrate_stereo_rig(rig, out, views, progress=bars("stereo views"))
     print_stereo_result(result, str(out))
 
@@ -98,7 +73,7 @@ def run(
     fresh_runs_dir(out)
     with open_rig(config, _confirm) as rig:
         cam_to_robot = rig.camera_to_robot()
-        with _bars() as bars:
+        with progress_bars() as bars:
             outcomes = run_plan(rig, plan, out, backend, bars("runs"), cam_to_robot)
     evaluation = evaluate_session(out / "runs", cam_to_robot, out)
     aborted = [o for o in outcomes if o.status != "complete"]
@@ -118,7 +93,7 @@ def demo(
     """Calibrate and run the (reduced) protocol on the embedded mock rig; write the report."""
     check_backend(backend)
     fresh_runs_dir(out)
-    with _bars() as bars:
+    with progress_bars() as bars:
         summary = run_demo(out, full, backend, progress=bars)
     print(json.dumps(summary, indent=2))
 

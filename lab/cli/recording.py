@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from lab.cli.bars import progress_bars
 from lab.cli.paths import writable_dir
 from lab.recording.reader import RunReader
 from lab.recording.replay import retrack
@@ -22,7 +23,8 @@ def replay(
     reader = RunReader(run)
     if reader.status != "complete":
         print(f"note: {run} is {reader.status}; re-tracking the frames it holds")
-    samples = retrack(run, backend, out)
+    with progress_bars(transient=True) as bars:
+        samples = retrack(run, backend, out, progress=bars("pairs re-tracked"))
     valid = sum(s.valid for s in samples)
     print(f"{len(samples)} track samples ({valid} valid) from {run} -> {out / 'tracks.jsonl'}")
 

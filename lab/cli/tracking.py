@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import typer
 
+from lab.cli.bars import progress_bars
 from protocol.calibration import StereoCalibration
 from protocol.errors import ConfigError
 from protocol.records import FrameMeta, StereoFrame, TrackSample
@@ -216,13 +217,16 @@ def track2d(
         check_points(pts, first.shape, f"{points}: points")
         tracker = make_point_tracker(backend)
         results = [tracker.initialize(first, pts)]
-        for frame in stream:
-            if frame.shape != first.shape:
-                raise InputError(
-                    f"{frames}: frame sizes differ ({frame.shape[1]}x{frame.shape[0]} "
-                    f"vs {first.shape[1]}x{first.shape[0]})"
-                )
-            results.extend(tracker.update(frame))
+        with progress_bars(transient=True) as bars:
+            tick = bars("frames tracked")
+            for k, frame in enumerate(stream, start=2):
+                if frame.shape != first.shape:
+                    raise InputError(
+                        f"{frames}: frame sizes differ ({frame.shape[1]}x{frame.shape[0]} "
+                        f"vs {first.shape[1]}x{first.shape[0]})"
+                    )
+                results.extend(tracker.update(frame))
+                tick(k, 0, "")
         results.extend(tracker.flush())
     except _ERRORS as err:
         _fail(err)
@@ -280,8 +284,11 @@ def track(
         else:
             query = grid_points(box, grid)
         samples.append(tracker.initialize(first, query))
-        for frame in stream:
-            samples.extend(tracker.update(frame))
+        with progress_bars(transient=True) as bars:
+            tick = bars("stereo pairs tracked")
+            for k, frame in enumerate(stream, start=2):
+                samples.extend(tracker.update(frame))
+                tick(k, 0, "")
         samples.extend(tracker.flush())
     except _ERRORS as err:
         _fail(err)

@@ -18,6 +18,7 @@ import numpy as np
 
 from drivers.cameras.errors import StreamEndedError
 from drivers.cameras.pairing import PairingStats
+from lab.progress import Progress
 from lab.recording import format as fmt
 from lab.recording.reader import RunReader
 from protocol.calibration import StereoCalibration
@@ -141,6 +142,7 @@ def retrack(
     backend: str,
     out_dir: str | os.PathLike[str],
     make_tracker: TrackerFactory = build_tracker,
+    progress: Progress | None = None,
 ) -> list[TrackSample]:
     """Re-track a recorded run offline with `backend`, behind the virtual mask it was tracked
     behind live; writes OUT/tracks.jsonl and OUT/retrack.json."""
@@ -150,6 +152,7 @@ def retrack(
     tracker = make_tracker(backend, run_geometry(reader))
     window = run_mask_window(reader)
     camera = ReplayStereoCamera(run_dir)
+    total = len(reader.frame_index())
     samples: list[TrackSample] = []
     t0 = time.perf_counter()
     with open(out / fmt.TRACKS, "w", encoding="utf-8") as f:
@@ -166,6 +169,8 @@ def retrack(
                 new_lines = "".join(fmt.track_line(s) + "\n" for s in new)
                 f.write(new_lines)
                 samples += new
+                if progress is not None:
+                    progress(camera.stats().pairs, total, "")
             rest = tracker.flush()
             f.write("".join(fmt.track_line(s) + "\n" for s in rest))
             samples += rest

@@ -1,0 +1,35 @@
+"""The command line's progress display (rich), fed through lab.progress callbacks."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from lab.progress import Progress as ProgressCallback
+
+
+@contextmanager
+def progress_bars(transient: bool = False) -> Iterator[Callable[[str], ProgressCallback]]:
+    """A rich progress display on stderr (stdout keeps the results); yields a factory of
+    per-task callbacks (total 0: not known). `transient` clears it when the work is done."""
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[label]}"),
+    )
+    with Progress(*columns, console=Console(stderr=True), transient=transient) as bars:
+
+        def factory(name: str) -> ProgressCallback:
+            task = bars.add_task(name, total=None, label="")
+
+            def update(done: int, total: int, label: str) -> None:
+                bars.update(task, completed=done, total=total or None, label=label)
+
+            return update
+
+        yield factory
