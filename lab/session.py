@@ -27,6 +27,7 @@ from protocol.errors import ConfigError
 from protocol.poses import PoseSetSpec, make_pose_set
 
 log = logging.getLogger(__name__)
+JOURNAL = "observations.jsonl"  # the camera-to-robot routine's poses, as observed
 
 
 def _board(rig: Rig) -> Board:
@@ -42,8 +43,10 @@ def calibrate_rig(
     settle_s: float = 0.3,
     speed_mm_s: float = 50.0,
     progress: Progress | None = None,
+    resume: bool = False,
 ) -> CameraToRobot:
-    """The 125-pose camera-to-robot routine around the rig's home; saves to `out_dir`."""
+    """The 125-pose camera-to-robot routine around the rig's home; saves to `out_dir`, where
+    `observations.jsonl` keeps every pose as it is observed (`resume` goes on from it)."""
     spec = poses or PoseSetSpec(centre_mm=tuple(float(v) for v in rig.home.position_mm))  # type: ignore[arg-type]
     board = _board(rig)
     rig.mount.mount("checkerboard")
@@ -52,6 +55,7 @@ def calibrate_rig(
     result = run_camera_to_robot(
         rig.robot, rig.camera, rig.geometry, make_pose_set(spec), settle_s, progress,
         board=board, speed_mm_s=speed_mm_s, safety=rig.config.safety,
+        journal=Path(out_dir) / JOURNAL, resume=resume,
     )  # fmt: skip
     result.save(Path(out_dir))
     return result.affine

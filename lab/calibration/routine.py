@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import logging
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -330,8 +332,13 @@ def run_camera_to_robot(
     speed_mm_s: float = 20.0,
     safety: SafetyLimits | None = None,
     sleep: Callable[[float], None] = time.sleep,
+    journal: Path | None = None,
+    resume: bool = False,
 ) -> CameraToRobotResult:
     """Visit every pose, observe the board, fit affine and rigid T_robot_cam (see CameraToRobotResult).
+
+    Each observation is appended to `journal` (JSON lines) as it is made; with `resume`, the
+    poses it already holds are not visited again.
 
     Poses keep the robot's orientation at the start, as in the paper's translation-only grid, so
     the unknown flange-to-board offset is absorbed by the fit (see `lab.calibration.hand_eye`).
@@ -340,16 +347,85 @@ def run_camera_to_robot(
     start = robot.current_pose().pose
     poses = [start.with_position(p) for p in pose_set.positions_mm]
     _check_targets(poses, speed_mm_s, safety)
+    done = read_journal(journal, pose_set) if journal is not None and resume else {}
+    if journal is not None:  # started afresh, or rewritten without a torn last line
+        Path(journal).parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(journal, "".join(_journal_line(done[i]) for i in sorted(done)))
+    if done:
+        log.info("resuming: %d of %d poses already observed in %s", len(done), len(poses), journal)
     observations = []
     for i, pose in enumerate(poses):
+        if i in done:
+            observations.append(done[i])
+            continue
         robot.move_to(pose, speed_mm_s)
         frame = settle_and_grab(camera, settle_s, sleep)
         reported = robot.current_pose().pose
         centre, n, reason = observe_frame(geometry, frame.left, frame.right, board)
         observations.append(PoseObservation(i, pose, reported, centre, n, reason))
+        if journal is not None:
+            append_journal(journal, observations[-1])
         if reason:
             log.warning("pose %d: %s", i, reason)
         if progress is not None:
             progress(i + 1, len(poses), reason or "ok")
     robot.move_to(start, speed_mm_s)
     return fit_observations(observations, pose_set.held_out)
+
+
+def _pose_list(pose: Pose | None) -> list[float] | None:
+    return None if pose is None else [*pose.position_mm, *pose.quat_wxyz]
+
+
+def _pose_from(values: list[float] | None) -> Pose | None:
+    return None if values is None else Pose(tuple(values[:3]), tuple(values[3:7]))  # type: ignore[arg-type]
+
+
+def _journal_line(obs: PoseObservation) -> str:
+    record = {
+        "index": obs.index,
+        "commanded": _pose_list(obs.commanded),
+        "reported": _pose_list(obs.reported),
+        "centre_cam_mm": None if obs.centre_cam_mm is None else obs.centre_cam_mm.tolist(),
+        "n_corners": obs.n_corners,
+        "reason": obs.reason,
+    }
+    return json.dumps(record) + "\n"
+
+
+def append_journal(path: Path, obs: PoseObservation) -> None:
+    """Append one observation as a JSON line, flushed to disk: a crash loses no visited pose."""
+    with Path(path).open("a", encoding="utf-8") as fh:
+        fh.write(_journal_line(obs))
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def read_journal(path: Path, pose_set: PoseSet) -> dict[int, PoseObservation]:
+    """The observations a journal holds, by pose index (none where it does not exist). A torn
+    last line (a crash mid-write) is skipped; a journal of another pose set is refused."""
+    path = Path(path)
+    if not path.exists():
+        return {}
+    out: dict[int, PoseObservation] = {}
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+        try:
+            d = json.loads(line)
+        except json.JSONDecodeError:
+            log.warning("%s: line %d is torn; that pose is observed again", path, n)
+            continue
+        i = int(d["index"])
+        commanded = _pose_from(d["commanded"])
+        if (
+            not 0 <= i < len(pose_set.positions_mm)
+            or commanded is None
+            or not np.allclose(commanded.position_mm, pose_set.positions_mm[i], atol=1e-6)
+        ):
+            raise ConfigError(f"{path}: pose {i} is not this pose set's; start without resuming")
+        centre = d["centre_cam_mm"]
+        out[i] = PoseObservation(
+            i, commanded, _pose_from(d["reported"]),
+            None if centre is None else np.asarray(centre, dtype=float),
+            int(d["n_corners"]), str(d["reason"]),
+        )  # fmt: skip
+    return out

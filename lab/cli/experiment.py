@@ -31,12 +31,18 @@ def calibrate(
     out: Annotated[
         Path, typer.Option("--out", help="folder for camera_to_robot.json and its report")
     ],
+    resume: Annotated[
+        bool,
+        typer.Option(
+            "--resume", help="go on from OUT/observations.jsonl, skipping the poses it holds"
+        ),
+    ] = False,
 ) -> None:
     """Run the 125-pose camera-to-robot calibration (checkerboard on the flange)."""
     config = load_model(RigConfig, rig_path)
     writable_dir(out)
     with open_rig(config, _confirm) as rig, progress_bars() as bars:
-        fit = calibrate_rig(rig, out, progress=bars("calibration"))
+        fit = calibrate_rig(rig, out, progress=bars("calibration"), resume=resume)
     held = fit.held_out
     if held is not None:
         print(f"held-out residual {held.mean_mm:.3f} +/- {held.std_mm:.3f} mm over {held.n} poses")

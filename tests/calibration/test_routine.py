@@ -115,3 +115,45 @@ def test_routine_refuses_poses_outside_the_safety_box() -> None:
             board=BOARD, safety=SafetyLimits(), sleep=lambda s: None,
         )  # fmt: skip
     assert robot.moves == []
+
+
+def test_an_interrupted_routine_keeps_its_poses_and_resumes(tmp_path: Path) -> None:
+    pose_set = make_pose_set(
+        PoseSetSpec(
+            centre_mm=(400, 0, 300), size_mm=(16, 10, 16), counts=(3, 2, 3), held_out_fraction=0.25
+        )
+    )
+    robot = BoardRobot()
+    camera = BoardCamera(robot, hide_at=set())
+    journal = tmp_path / "observations.jsonl"
+
+    def interrupt_at_7(i: int, n: int, label: str) -> None:
+        if i == 7:
+            raise KeyboardInterrupt
+
+    geometry = StereoGeometry(camera.cal)
+    with pytest.raises(KeyboardInterrupt):
+        run_camera_to_robot(
+            robot, camera, geometry, pose_set, 0.0, interrupt_at_7,
+            board=BOARD, safety=SafetyLimits(), sleep=lambda s: None, journal=journal,
+        )  # fmt: skip
+    assert len(journal.read_text().splitlines()) == 7  # every pose visited is on disk
+    with journal.open("a") as fh:
+        fh.write('{"index": 7, "comm')  # a torn last line, as a crash mid-write leaves
+    robot.moves.clear()
+    result = run_camera_to_robot(
+        robot, camera, geometry, pose_set, 0.0, None,
+        board=BOARD, safety=SafetyLimits(), sleep=lambda s: None, journal=journal, resume=True,
+    )  # fmt: skip
+    assert len(robot.moves) == len(pose_set) - 7 + 1  # the rest, then back to the start
+    assert len(journal.read_text().splitlines()) == len(pose_set)  # the torn line is gone
+    assert [o.index for o in result.observations] == list(range(len(pose_set)))
+    assert result.affine.held_out is not None and result.affine.held_out.mean_mm < 0.1
+    other = make_pose_set(
+        PoseSetSpec(centre_mm=(410, 0, 300), size_mm=(16, 10, 16), counts=(3, 2, 3))
+    )
+    with pytest.raises(ConfigError, match="not this pose set's"):
+        run_camera_to_robot(
+            robot, camera, geometry, other, 0.0, None,
+            board=BOARD, safety=SafetyLimits(), sleep=lambda s: None, journal=journal, resume=True,
+        )  # fmt: skip
