@@ -8,7 +8,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from lab.experiment import run_plan
+from lab.experiment import check_backends, run_plan
 from lab.progress import Progress
 from lab.rig import open_rig
 from lab.session import calibrate_rig, evaluate_session
@@ -52,6 +52,7 @@ def run_demo(
     save_model(plan, out_dir / "plan.yaml")
     t0 = time.monotonic()
     with open_rig(rig_config) as rig:
+        check_backends(rig, backend)  # before the calibration's two minutes
         cam_to_robot = calibrate_rig(
             rig, out_dir / "calibration", plan.calibration.model_copy(
                 update={"centre_mm": tuple(float(v) for v in rig.home.position_mm)}

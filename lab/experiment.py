@@ -120,6 +120,12 @@ def _stop_until_ended(rig: Rig, streamer: _Streamer, grace_s: float = 5.0) -> No
             rig.robot.stop()
 
 
+def check_backends(rig: Rig, backend: str) -> str:
+    """Build the run's trackers once, before any motion, so that a backend that cannot be built
+    (unknown, or weights missing) fails now; returns the backend really used."""
+    return _make_tracker(rig, backend)[1].name
+
+
 def _make_tracker(rig: Rig, backend: str) -> tuple[Tracker3D, Backends]:
     options = rig.config.tracking
     backends = build_backends(
@@ -252,8 +258,10 @@ def run_plan(
     progress: Progress | None = None,
     cam_to_robot: CameraToRobot | None = None,
 ) -> list[RunOutcome]:
-    """Execute every run of the plan (checked against the safety limits before any motion)."""
+    """Execute every run of the plan (checked against the safety limits, and the backend built,
+    before any motion)."""
     runs = planned_trajectories(plan, rig, cam_to_robot)
+    check_backends(rig, backend)
     runs_dir = Path(out_dir) / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
     outcomes = []
