@@ -78,15 +78,14 @@ def main() -> None:
     (the traceback is logged at DEBUG: rerun with --verbose to see it)."""
     try:
         app()
-    except _INPUT_ERRORS as err:
+    except Exception as err:
         log.debug("traceback", exc_info=True)
-        print(f"error: {error_line(err)}", file=sys.stderr)
-        sys.exit(2)
-    except _DEVICE_ERRORS as err:
-        log.debug("traceback", exc_info=True)
-        print(f"error: {error_line(err)}", file=sys.stderr)
-        sys.exit(1)
-    except Exception as err:  # a bug or an unforeseen failure: still one line, no traceback
-        log.debug("traceback", exc_info=True)
-        print(f"error: {error_line(err)} (rerun with --verbose for the traceback)", file=sys.stderr)
-        sys.exit(1)
+        hint = ""
+        if isinstance(err, _INPUT_ERRORS):
+            code = 2
+        elif isinstance(err, _DEVICE_ERRORS):
+            code = 1
+        else:  # a bug or an unforeseen failure: still one line, no traceback
+            code, hint = 1, " (rerun with --verbose for the traceback)"
+        print(f"error: {error_line(err)}{hint}", file=sys.stderr)
+        sys.exit(code)

@@ -91,7 +91,18 @@ def test_move_to_positions_the_arm(ctl, robot):
     )
 
 
-def test_follow_matches_the_mock_dynamics(ctl, robot):
+def test_follow_matches_the_mock_dynamics(ctl, egm_port):
+    # Mock and driver share this process: a one-off stall of it (seen twice in CI, right after
+    # the install) must not end the stream; lost feedback has tests of its own.
+    robot = AbbRobot(_config(ctl, egm_port, feedback_timeout_s=0.5), SafetyLimits())
+    robot.connect()
+    try:
+        _follow_matches_the_mock_dynamics(ctl, robot)
+    finally:
+        robot.close()
+
+
+def _follow_matches_the_mock_dynamics(ctl, robot):
     robot.move_to(HOME, 100.0)
     q_start = ctl.motion.joints_rad
     traj = _trajectory(3.0)
