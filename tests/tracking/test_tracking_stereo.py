@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from tracking_scenes import occluded_square, shifted, texture
 
+import tracking.classical.stereo as stereo_module
 from benchmarks.stereo_motorcycle import load_pair, sample_index
 from tracking.classical import EpipolarMatcher
 
@@ -28,6 +29,24 @@ def test_sub_pixel_disparity_on_a_shifted_texture(disparity_px: float) -> None:
     assert np.max(np.abs(d - disparity_px)) < 0.1
     assert np.max(np.abs(res.points_right_xy[:, 1] - pts[:, 1])) < 0.1
     assert np.all(res.score > 0.9)
+
+
+@pytest.mark.parametrize("options", [{}, {"aggregate": True, "fill_occlusions": True}])
+def test_many_points_are_matched_in_batches_with_the_same_answers(
+    options: dict, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    left = texture((200, 400), seed=4)
+    right = shifted(left, -23.5, 0.0)
+    right[:, 60:110] = texture((200, 50), seed=5)  # some points without a match
+    pts = _grid(60, 380, 20, 180, 7)
+    matcher = EpipolarMatcher(max_disparity_px=60, **options)
+    whole = matcher.match(left, right, pts)
+    monkeypatch.setattr(stereo_module, "POINTS_PER_BATCH", 10)  # 49 points: 5 batches
+    batched = matcher.match(left, right, pts)
+    np.testing.assert_array_equal(batched.valid, whole.valid)
+    np.testing.assert_allclose(batched.points_right_xy, whole.points_right_xy, equal_nan=True)
+    np.testing.assert_allclose(batched.score, whole.score)
+    assert 10 < whole.valid.sum() < len(pts)
 
 
 def test_per_point_range_excludes_the_true_match() -> None:

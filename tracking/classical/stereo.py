@@ -20,6 +20,7 @@ from tracking.classical.zncc import row_zncc_batch
 from tracking.interfaces import StereoResult, check_pair, check_points
 
 COST_CELLS_PER_BATCH = 1 << 22  # ray cost cells per batch of points (float32, plus temporaries)
+POINTS_PER_BATCH = 256  # points searched together in the window modes (about 1 GB at 1080p)
 WindowMode = Literal["centred", "fallback", "best"]
 DenseMethod = Literal["sgm", "filter", "sgm+filter"]
 DENSE_METHODS = get_args(DenseMethod)
@@ -131,15 +132,40 @@ class EpipolarMatcher:
         images = (left8, right8, left32, right32)
         if self.segments:
             return self._match_segments(left, right, images, pts, d_min, d_max)
+        codes = None
+        if self.aggregate:
+            codes = (census(left8, self.census_radius), census(right8, self.census_radius))
+        if len(pts) > POINTS_PER_BATCH:  # each point's search holds a few MB of windows
+            b = POINTS_PER_BATCH
+            parts = [
+                self._match_points(
+                    images, codes, pts[k : k + b], d_min[k : k + b], d_max[k : k + b]
+                )
+                for k in range(0, len(pts), b)
+            ]
+            return StereoResult(
+                points_right_xy=np.vstack([r.points_right_xy for r in parts]),
+                score=np.concatenate([r.score for r in parts]),
+                valid=np.concatenate([r.valid for r in parts]),
+            )
+        return self._match_points(images, codes, pts, d_min, d_max)
+
+    def _match_points(
+        self,
+        images: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+        codes: tuple[np.ndarray, np.ndarray] | None,
+        pts: np.ndarray,
+        d_min: np.ndarray,
+        d_max: np.ndarray,
+    ) -> StereoResult:
+        """The window (or, with census `codes`, ray-aggregated) modes on one batch of points."""
         n = len(pts)
         out = np.full((n, 2), np.nan)
         score = np.zeros(n)
         valid = np.zeros(n, dtype=bool)
         first = "best" if self.windows == "best" else "centred"
         todo = np.arange(n)
-        codes = None
-        if self.aggregate:
-            codes = (census(left8, self.census_radius), census(right8, self.census_radius))
+        if codes is not None:
             out, score, valid = self._match_aggregated(images, codes, pts, d_min, d_max)
             todo = todo[~valid]
         for mode in (
