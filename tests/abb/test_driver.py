@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -91,15 +93,22 @@ def test_move_to_positions_the_arm(ctl, robot):
     )
 
 
-def test_follow_matches_the_mock_dynamics(ctl, egm_port):
-    # Mock and driver share this process: a one-off stall of it (seen twice in CI, right after
-    # the install) must not end the stream; lost feedback has tests of its own.
+@contextmanager
+def _patient_robot(ctl, egm_port) -> Iterator[AbbRobot]:
+    """A driver that allows 0.5 s feedback gaps: mock and driver share this process, and a one-off
+    stall of it (a starved GIL; seen in CI right after the install) must not end the stream.
+    Lost feedback has tests of its own."""
     robot = AbbRobot(_config(ctl, egm_port, feedback_timeout_s=0.5), SafetyLimits())
     robot.connect()
     try:
-        _follow_matches_the_mock_dynamics(ctl, robot)
+        yield robot
     finally:
         robot.close()
+
+
+def test_follow_matches_the_mock_dynamics(ctl, egm_port):
+    with _patient_robot(ctl, egm_port) as robot:
+        _follow_matches_the_mock_dynamics(ctl, robot)
 
 
 def _follow_matches_the_mock_dynamics(ctl, robot):
@@ -121,13 +130,8 @@ def _follow_matches_the_mock_dynamics(ctl, robot):
 
 @pytest.mark.slow
 def test_follow_30_s_at_80_mm_s(ctl, egm_port):
-    # Mock and driver share this process: allow feedback gaps that only a starved GIL causes.
-    robot = AbbRobot(_config(ctl, egm_port, feedback_timeout_s=0.5), SafetyLimits())
-    robot.connect()
-    try:
+    with _patient_robot(ctl, egm_port) as robot:
         _follow_30_s(ctl, robot)
-    finally:
-        robot.close()
 
 
 def _follow_30_s(ctl, robot):

@@ -39,6 +39,19 @@ def _plan(**kw) -> ExperimentPlan:
     return ExperimentPlan(**{**base, **kw})
 
 
+def _fail_camera_read_at(rig, monkeypatch: pytest.MonkeyPatch, call: int) -> None:
+    """Make the camera's `call`-th read raise MemoryError, as a runner's frame loop may."""
+    real_read, calls = rig.camera.read, []
+
+    def failing_read(timeout_s=None):
+        calls.append(1)
+        if len(calls) == call:
+            raise MemoryError("frame buffer exhausted")
+        return real_read(timeout_s)
+
+    monkeypatch.setattr(rig.camera, "read", failing_read)
+
+
 @pytest.fixture(scope="module")
 def rig():
     with open_rig(RigConfig(rig="mock")) as r:
@@ -153,15 +166,7 @@ def test_any_failure_mid_run_leaves_an_aborted_recording_and_a_stopped_robot(
 ) -> None:
     plan = _plan(duration_s=2.0)
     ((spec, traj),) = planned_trajectories(plan, rig)
-    real_read, calls = rig.camera.read, []
-
-    def failing_read(timeout_s=None):
-        calls.append(1)
-        if len(calls) == 20:
-            raise MemoryError("frame buffer exhausted")
-        return real_read(timeout_s)
-
-    monkeypatch.setattr(rig.camera, "read", failing_read)
+    _fail_camera_read_at(rig, monkeypatch, 20)
     with pytest.raises(MemoryError):
         execute_run(rig, spec, traj, plan, tmp_path, "classical")
     reader = RunReader(tmp_path / spec.run_id)
@@ -195,18 +200,12 @@ def test_a_failing_robot_stop_is_noted_and_the_recording_still_closed(
 ) -> None:
     plan = _plan(duration_s=2.0)
     ((spec, traj),) = planned_trajectories(plan, rig)
-    real_read, real_stop, calls = rig.camera.read, rig.robot.stop, []
-
-    def failing_read(timeout_s=None):
-        calls.append(1)
-        if len(calls) == 10:
-            raise MemoryError("frame buffer exhausted")
-        return real_read(timeout_s)
+    real_stop = rig.robot.stop
 
     def failing_stop():
         raise ConnectionError("controller unreachable")
 
-    monkeypatch.setattr(rig.camera, "read", failing_read)
+    _fail_camera_read_at(rig, monkeypatch, 10)
     monkeypatch.setattr(rig.robot, "stop", failing_stop)
     try:
         with pytest.raises(MemoryError):
@@ -224,20 +223,14 @@ def test_a_stop_landing_before_the_stream_begins_still_stops_it(
 ) -> None:
     plan = _plan(duration_s=3.0)
     ((spec, traj),) = planned_trajectories(plan, rig)
-    real_read, real_follow, calls = rig.camera.read, rig.robot.follow, []
+    real_follow = rig.robot.follow
 
     def late_follow(trajectory, on_sample=None):
         time.sleep(0.4)  # the stream thread is slow to start: the runner's stop comes first
         return real_follow(trajectory, on_sample=on_sample)
 
-    def failing_read(timeout_s=None):
-        calls.append(1)
-        if len(calls) == 2:  # the first frame after the stream thread started
-            raise MemoryError("frame buffer exhausted")
-        return real_read(timeout_s)
-
     monkeypatch.setattr(rig.robot, "follow", late_follow)
-    monkeypatch.setattr(rig.camera, "read", failing_read)
+    _fail_camera_read_at(rig, monkeypatch, 2)  # the first frame after the stream thread started
     t0 = time.monotonic()
     with pytest.raises(MemoryError):
         execute_run(rig, spec, traj, plan, tmp_path, "classical")
