@@ -34,7 +34,7 @@ from lab.evaluation.metrics import path_errors_mm
 from mocks.world import StereoWorld, WorldConfig
 from protocol.plan import VirtualMask
 from protocol.records import FrameMeta, StereoFrame
-from protocol.trajectory import STAGE_AXES, TrajectorySpec, generate_trajectory
+from protocol.trajectory import STAGE_AXES, TrajectorySpec, as_rotation, generate_trajectory
 from tracking.classical import EpipolarMatcher, LKTracker
 from tracking.geometry import StereoGeometry
 from tracking.interfaces import TrackResult
@@ -82,7 +82,7 @@ def render_scene(
     R_robot_cam = np.asarray(world.truth.T_robot_cam)[:3, :3]
     spec = TrajectorySpec(
         stage=stage, speed_mm_s=speed_mm_s, duration_s=DURATION_S, seed=seed,
-        R_robot_cam=tuple(tuple(float(v) for v in row) for row in R_robot_cam),
+        R_robot_cam=as_rotation(R_robot_cam),
     )  # fmt: skip
     traj = generate_trajectory(spec)
     pose_at = partial(traj.pose_at, world.home_pose)

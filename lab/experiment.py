@@ -23,7 +23,7 @@ from lab.rig import Rig
 from protocol.calibration import CameraToRobot
 from protocol.plan import ExperimentPlan, RunSpec
 from protocol.records import Event, StereoFrame
-from protocol.trajectory import Rotation, Trajectory, generate_trajectory
+from protocol.trajectory import Rotation, Trajectory, as_rotation, generate_trajectory
 from tracking.backends import Backends, build_backends
 from tracking.masking import mask_frame
 from tracking.queries import centre_template, grid_points
@@ -64,8 +64,7 @@ def stage_rotation(cam_to_robot: CameraToRobot | None) -> Rotation | None:
     the rotation part of the camera-to-robot calibration."""
     if cam_to_robot is None:
         return None
-    R = cam_to_robot.rotation
-    return tuple(tuple(float(v) for v in row) for row in R)  # type: ignore[return-value]
+    return as_rotation(cam_to_robot.rotation)
 
 
 def planned_trajectories(

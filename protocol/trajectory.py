@@ -23,6 +23,14 @@ from protocol.pose import Pose
 Stage = Literal["z", "xy", "xyz"]
 Vector3 = tuple[float, float, float]
 Rotation = tuple[Vector3, Vector3, Vector3]
+
+
+def as_rotation(matrix: object) -> Rotation:
+    """A 3x3 matrix (array or nested lists, as JSON gives) as the specs' tuple of float rows."""
+    R = np.asarray(matrix, dtype=float).reshape(3, 3)
+    return tuple(tuple(float(v) for v in row) for row in R)  # type: ignore[return-value]
+
+
 STAGE_AXES: dict[str, tuple[int, ...]] = {"z": (2,), "xy": (0, 1), "xyz": (0, 1, 2)}
 _STAGE_CODE = {"z": 1, "xy": 2, "xyz": 3}
 _DS_MM = 0.02  # arclength resolution of the dense path

@@ -9,7 +9,7 @@ import numpy as np
 
 from protocol.plan import RunSpec
 from protocol.records import RobotSample, TrackSample
-from protocol.trajectory import STAGE_AXES, Rotation, Stage
+from protocol.trajectory import STAGE_AXES, Rotation, Stage, as_rotation
 
 
 @dataclass(frozen=True)
@@ -25,12 +25,11 @@ class RunMeta:
     backend: str
     group: str = "protocol"
     complete: bool = True
-    R_robot_cam: Rotation | None = None  # the stage moved along the camera's axes, oriented so
+    R_robot_cam: Rotation | None = None  # the camera's axes the stage moved along (None: robot's)
 
     def __post_init__(self) -> None:
         if self.R_robot_cam is not None:  # lists, as read back from JSON
-            rows = tuple(tuple(float(v) for v in row) for row in self.R_robot_cam)
-            object.__setattr__(self, "R_robot_cam", rows)
+            object.__setattr__(self, "R_robot_cam", as_rotation(self.R_robot_cam))
 
     @property
     def axes(self) -> tuple[int, ...]:

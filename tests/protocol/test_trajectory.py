@@ -8,7 +8,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from protocol.pose import Pose, rotvec_to_matrix
-from protocol.trajectory import STAGE_AXES, TrajectorySpec, generate_trajectory, trajectory_seeds
+from protocol.trajectory import (
+    STAGE_AXES,
+    TrajectorySpec,
+    as_rotation,
+    generate_trajectory,
+    trajectory_seeds,
+)  # fmt: skip
 
 CENTRE = (400.0, 0.0, 300.0)
 
@@ -113,7 +119,7 @@ R_ROBOT_CAM = ((0.0, -1.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 0.0, -1.0))  # looking 
 
 def test_a_camera_z_stage_moves_along_the_optical_axis_inside_the_cube() -> None:
     R = np.array(R_ROBOT_CAM) @ rotvec_to_matrix(np.array([0.3, -0.5, 0.2]))  # a tilted scope
-    R_tuple = tuple(tuple(float(v) for v in row) for row in R)
+    R_tuple = as_rotation(R)
     spec = TrajectorySpec(stage="z", speed_mm_s=40.0, duration_s=5.0, R_robot_cam=R_tuple)
     traj = generate_trajectory(spec, 100.0)
     offset_cam = traj.position_mm @ R  # robot-frame offsets (centre 0) in camera axes

@@ -11,7 +11,13 @@ import numpy as np
 from lab.evaluation.metrics import path_errors_mm
 from mocks.world import StereoWorld, WorldConfig
 from protocol.records import FrameMeta, StereoFrame
-from protocol.trajectory import STAGE_AXES, Rotation, TrajectorySpec, generate_trajectory
+from protocol.trajectory import (
+    STAGE_AXES,
+    Rotation,
+    TrajectorySpec,
+    as_rotation,
+    generate_trajectory,
+)  # fmt: skip
 
 FPS = 30.0
 
@@ -79,8 +85,7 @@ def world(phantom: str = "tissue") -> StereoWorld:
 def camera_axes(w: StereoWorld) -> Rotation:
     """The camera's axes in the robot frame, from the world's true camera-to-robot transform:
     the stages move along them, as in the lab's protocol."""
-    R = np.asarray(w.truth.T_robot_cam)[:3, :3]
-    return tuple(tuple(float(v) for v in row) for row in R)  # type: ignore[return-value]
+    return as_rotation(np.asarray(w.truth.T_robot_cam)[:3, :3])
 
 
 @lru_cache(maxsize=8)
