@@ -18,6 +18,11 @@ from protocol.calibration import CameraToRobot, Residuals, nearest_rotation
 
 Kind = Literal["affine", "rigid"]
 _MIN_ROTATION_SPREAD_RAD = 1e-3
+# Across a direction where the board centres barely spread, an affine is free: it fits the poses
+# (held-out ones too) and maps anything off them arbitrarily. The thinnest RMS spread must reach
+# this share of the widest, and this many mm (duplicate poses spread by their noise only).
+_MIN_THICKNESS_RATIO = 1e-2
+_MIN_THICKNESS_MM = 0.5
 
 
 def _check(cam_mm: np.ndarray, robot_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -28,6 +33,21 @@ def _check(cam_mm: np.ndarray, robot_mm: np.ndarray) -> tuple[np.ndarray, np.nda
     if len(cam) < 4:
         raise ValueError(f"need at least 4 poses to fit, got {len(cam)}")
     return cam, robot
+
+
+def spread_problem(points_mm: np.ndarray) -> str:
+    """Why these points cannot determine a 3D affine (empty when they can): they lie at one
+    point, on a line or in a plane."""
+    p = np.asarray(points_mm, dtype=float).reshape(-1, 3)
+    rms = np.linalg.svd(p - p.mean(axis=0), compute_uv=False) / np.sqrt(max(len(p), 1))
+    rms = np.pad(rms, (0, 3 - len(rms)))
+    if rms[2] >= _MIN_THICKNESS_MM and rms[2] >= _MIN_THICKNESS_RATIO * rms[0]:
+        return ""
+    return (
+        f"the {len(p)} board centres spread only {rms[0]:.2f} / {rms[1]:.2f} / {rms[2]:.3f} mm "
+        "(RMS along their principal axes): they lie at one point, on a line or in a plane, "
+        "where an affine is undetermined; the poses must span all three axes"
+    )
 
 
 def kabsch(cam_mm: np.ndarray, robot_mm: np.ndarray) -> np.ndarray:
@@ -54,6 +74,9 @@ def fit_affine(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares 3x4 affine (12 parameters) and the flange-frame board offset (zeros if unobservable)."""
     cam, robot = _check(cam_mm, robot_mm)
+    problem = spread_problem(cam)
+    if problem:
+        raise ValueError(f"cannot fit camera to robot: {problem}")
     n = len(cam)
     with_offset = rotation_spread_rad(R_robot_flange) > _MIN_ROTATION_SPREAD_RAD
     cols = 15 if with_offset else 12

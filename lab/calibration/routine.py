@@ -22,6 +22,7 @@ from lab.calibration.hand_eye import (
     fit_camera_to_robot,
     kfold_residuals_mm,
     point_residuals_mm,
+    spread_problem,
 )
 from lab.progress import Progress
 from protocol.calibration import CameraToRobot
@@ -204,13 +205,6 @@ def _split_indices(observations: Sequence[PoseObservation]) -> tuple[np.ndarray,
 OUTLIER_FLOOR_MM = 0.5
 
 
-def _flat(points: np.ndarray) -> bool:
-    """Whether points lie (nearly) in a plane or on a line: an affine fitted to them is free
-    across it, and would fit any points there exactly."""
-    singular = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
-    return bool(singular[2] < 1e-3 * singular[0])
-
-
 def _least_median_affine(
     cam: np.ndarray, robot: np.ndarray, trials: int = 300, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -222,7 +216,7 @@ def _least_median_affine(
     best, best_score = fit_affine(cam, robot, None), np.inf
     for _ in range(trials):
         pick = rng.choice(len(cam), size=6, replace=False)
-        if _flat(cam[pick]):
+        if spread_problem(cam[pick]):
             continue
         M, offset = fit_affine(cam[pick], robot[pick], None)
         score = float(np.median(point_residuals_mm(M, cam, robot, None, offset)))

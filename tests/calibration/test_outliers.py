@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from lab.calibration.board import Board
 from lab.calibration.routine import PoseObservation, correspondence_problem, fit_observations
@@ -94,3 +95,30 @@ def test_a_small_clean_pose_set_loses_no_pose_to_a_flat_screening_fit() -> None:
         result = fit_observations(observations, [7, 9])
         assert all(o.ok for o in result.observations), [o.reason for o in result.observations]
         assert result.affine.held_out is not None and result.affine.held_out.max_mm < 0.05
+
+
+@pytest.mark.parametrize(
+    ("size_mm", "counts"),
+    [
+        ((25.0, 25.0, 25.0), (5, 5, 1)),
+        ((25.0, 25.0, 25.0), (25, 1, 1)),
+        ((0.0, 0.0, 0.0), (5, 5, 1)),
+    ],
+    ids=["one-plane", "one-line", "one-point"],
+)
+def test_a_pose_set_that_does_not_span_three_axes_is_refused(
+    size_mm: tuple[float, float, float], counts: tuple[int, int, int]
+) -> None:
+    # the affine is free across the missing axis: it fit every pose (held-out ones too, to
+    # 0.01 mm) and put a point 20 mm off the plane 24 mm wrong
+    poses = make_pose_set(PoseSetSpec(size_mm=size_mm, counts=counts))
+    R = rotvec_to_matrix(np.array([0.3, -2.5, 0.4]))
+    t = np.array([400.0, -20.0, 310.0])
+    rng = np.random.default_rng(0)
+    observations = []
+    for i, p in enumerate(poses.positions_mm):
+        pose = Pose.from_position(p)
+        cam = R.T @ (p - t) + rng.normal(0, 0.02, 3)
+        observations.append(PoseObservation(i, pose, pose, cam, 20))
+    with pytest.raises(ValueError, match="one point, on a line or in a plane"):
+        fit_observations(observations, poses.held_out)
