@@ -301,30 +301,34 @@ class SyncBox:
 
     def _dispatch(self, line: bytes, t_receive_s: float) -> None:
         msg = parse_line(line)
-        if msg is None:
+        try:
+            if msg is None:
+                raise ValueError("not a framed line")
+            self._handle(msg, t_receive_s)
+        except (IndexError, ValueError) as err:  # a framed line can still carry bad fields
             self.stats.bad_lines += 1
+            log.debug("%s: line dropped (%s): %r", self.port, err, line)
             return
         self.last_heard_s = t_receive_s
+
+    def _handle(self, msg: Message, t_receive_s: float) -> None:
         if msg.kind in ("EVT", "HB"):
             b = int(msg.fields[0])
+            if msg.kind == "EVT":
+                t_us, source, value = int(msg.fields[1]), msg.fields[2], int(msg.fields[3])
             if self._box_seq is not None and b > self._box_seq + 1:
                 self.stats.lost_messages += b - self._box_seq - 1
             self._box_seq = b
             if msg.kind == "EVT" and self.clock.ready:
-                t_us = int(msg.fields[1])
                 self.events.put(
-                    SyncEvent(
-                        b,
-                        t_us,
-                        self.clock.to_host(t_us),
-                        msg.fields[2],
-                        int(msg.fields[3]),
-                        t_receive_s,
-                    )
+                    SyncEvent(b, t_us, self.clock.to_host(t_us), source, value, t_receive_s)
                 )
         elif msg.kind in ("VER", "PONG", "OK", "ERR"):
+            h = int(msg.fields[0])
+            if msg.kind == "PONG":
+                int(msg.fields[1])  # sync_clock reads the box time
             with self._reply_ready:
-                self._replies[int(msg.fields[0])] = (msg, t_receive_s)
+                self._replies[h] = (msg, t_receive_s)
                 self._reply_ready.notify_all()
 
     def _lost(self, err: BaseException) -> None:

@@ -169,3 +169,17 @@ def test_led_method_end_to_end_recovers_capture_latency(box):
     )
     assert abs(est.lag_s - 0.055) < 1 / 30
     assert abs(est.lag_s - 0.055) < 0.012
+
+
+def test_well_framed_line_with_bad_fields_is_counted_not_fatal(box):
+    # A line whose checksum passes but whose fields do not parse (8-bit XOR lets 1 in 256 garbled
+    # lines through) must be dropped and counted; before, it killed the reader thread.
+    dev = SyncBox(str(box.link_path), sync_rounds=2, reply_timeout_s=0.5)
+    try:
+        for kind, fields in [("HB", ()), ("EVT", ("x", "1", "LED", "1")), ("OK", ("?",))]:
+            box._send(kind, *fields)
+        box._send("PONG", 99)  # a reply without the box time
+        assert dev.request("PING").kind == "PONG"
+        assert dev.stats.bad_lines == 4
+    finally:
+        dev.close()
