@@ -194,7 +194,11 @@ class SyncBox:
         self._open_port()
         self._thread = threading.Thread(target=self._run, name=f"syncbox:{port}", daemon=True)
         self._thread.start()
-        self._handshake()
+        try:
+            self._handshake()
+        except BaseException:
+            self.close()  # a retry must find the port free (it is locked exclusively)
+            raise
 
     @property
     def connected(self) -> bool:

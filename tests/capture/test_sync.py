@@ -183,3 +183,12 @@ def test_well_framed_line_with_bad_fields_is_counted_not_fatal(box):
         assert dev.stats.bad_lines == 4
     finally:
         dev.close()
+
+
+def test_failed_handshake_releases_the_port(box):
+    box.silent = True
+    with pytest.raises(SyncBoxError, match="no reply"):
+        SyncBox(str(box.link_path), sync_rounds=1, reply_timeout_s=0.2)
+    box.silent = False
+    dev = SyncBox(str(box.link_path), sync_rounds=1)  # before: "could not exclusively lock port"
+    dev.close()
