@@ -176,6 +176,23 @@ def _fit(
     return calibration, np.asarray(per_view, dtype=float).reshape(len(views), 2)
 
 
+def _layout_problem(calibration: StereoCalibration) -> str:
+    """Why the pair is not a left camera with its partner to its right (empty when it is).
+
+    The tracker takes x_right = x_left - d with d > 0 in horizontally rectified images; swapped
+    images calibrate as well, but every disparity is negative there.
+    """
+    a = calibration.arrays()
+    centre = -a["R"].T @ a["T"]  # the right camera's optical centre in the left camera's frame
+    if centre[0] > 0 and abs(centre[0]) >= abs(centre[1]):
+        return ""
+    return (
+        f"the right camera's centre lies at ({centre[0]:.2f}, {centre[1]:.2f}, {centre[2]:.2f}) mm "
+        "in the left camera's frame, not to its right (+x): are the left and right images "
+        "swapped, or the pair mounted vertically?"
+    )
+
+
 def calibrate_stereo(
     views: Sequence[StereoView],
     board: Board,
@@ -191,7 +208,8 @@ def calibrate_stereo(
     A view is rejected when the board is missing from either image, or when its reprojection RMS
     exceeds `max_view_rms_px` or `outlier_factor` times the median; the fit is then repeated.
     Where rejecting would leave fewer than `min_views` and views above `max_view_rms_px` remain,
-    the calibration is refused (a wrong pattern or square size looks like that).
+    the calibration is refused (a wrong pattern or square size looks like that); so is a pair
+    whose right camera does not sit to the left camera's right (swapped images).
     """
     if not (np.isfinite(max_view_rms_px) and max_view_rms_px > 0):
         raise ConfigError(
@@ -240,6 +258,9 @@ def calibrate_stereo(
             f"{calibration.rms_px:.2f} px) and too few would be left without them; check the "
             "pattern (inner corners, COLSxROWS), the square size and the image pairs"
         )
+    layout = _layout_problem(calibration)
+    if layout:
+        raise ConfigError(layout)
     for v, rms in zip(usable, per_view, strict=True):
         reports[v.name] = ViewReport(v.name, True, float(rms[0]), float(rms[1]))
     log.info(

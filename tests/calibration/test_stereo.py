@@ -57,13 +57,13 @@ def test_cli_recovers_focal_and_baseline(views_dir: Path, tmp_path: Path) -> Non
     assert (tmp_path / "stereo_summary.md").read_text().count("| yes |") == 9
 
 
-def test_outlier_view_is_rejected() -> None:
-    rng = np.random.default_rng(3)
+def _projected_views(rng: np.random.Generator, n: int) -> list[StereoView]:
+    """`n` board views projected into both cameras of TRUE with 0.1 px corner noise."""
     obj = BOARD.object_points()
     K, D = np.array(TRUE.K1), np.zeros(5)
     a = TRUE.arrays()
     views = []
-    for i in range(8):
+    for i in range(n):
         rv = rng.uniform(-0.4, 0.4, 3)
         tv = np.array([rng.uniform(-15, 0), rng.uniform(-10, 0), rng.uniform(90, 110)])
         left, _ = cv2.projectPoints(obj, rv, tv, K, D)
@@ -72,9 +72,15 @@ def test_outlier_view_is_rejected() -> None:
         right, _ = cv2.projectPoints(obj, rv_r, a["R"] @ tv + a["T"], np.array(TRUE.K2), D)
         left = left.reshape(-1, 2) + rng.normal(0, 0.1, (len(obj), 2))
         right = right.reshape(-1, 2) + rng.normal(0, 0.1, (len(obj), 2))
-        if i == 5:
-            left = left + rng.normal(0, 3.0, left.shape)  # a smeared detection
         views.append(StereoView(f"v{i}", left, right))
+    return views
+
+
+def test_outlier_view_is_rejected() -> None:
+    rng = np.random.default_rng(3)
+    views = _projected_views(rng, 8)
+    smeared_5 = views[5].left_px + rng.normal(0, 3.0, views[5].left_px.shape)
+    views[5] = StereoView("v5", smeared_5, views[5].right_px)  # a smeared detection
     result = calibrate_stereo(views, BOARD, TRUE.image_size)
     bad = [v for v in result.views if not v.used]
     assert [v.name for v in bad] == ["v5"] and "outlier" in bad[0].reason
@@ -85,6 +91,17 @@ def test_outlier_view_is_rejected() -> None:
         calibrate_stereo(smeared, BOARD, TRUE.image_size)  # every view smeared: refused
     with pytest.raises(ConfigError, match="max_view_rms_px must be a positive"):
         calibrate_stereo(views, BOARD, TRUE.image_size, max_view_rms_px=float("nan"))
+
+
+def test_swapped_left_and_right_images_are_refused() -> None:
+    # the tracker takes x_right = x_left - d with d > 0: a pair calibrated from swapped images
+    # (0.14 px RMS) put the right camera 5 mm to the left, and every triangulation came out NaN
+    views = [
+        StereoView(v.name, v.right_px, v.left_px)
+        for v in _projected_views(np.random.default_rng(3), 8)
+    ]
+    with pytest.raises(ConfigError, match="left and right images swapped"):
+        calibrate_stereo(views, BOARD, TRUE.image_size)
 
 
 def test_missing_partner_is_an_error(tmp_path: Path) -> None:
