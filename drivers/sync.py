@@ -352,6 +352,8 @@ class SyncBox:
                 continue
             self.stats.reconnects += 1
             self.stats.gaps.append((t_lost, time.monotonic()))
+            # an unplugged box lost power (an Arduino also resets on open): its clock restarted
+            self.clock = ClockMap(self.clock.keep_fraction, self.clock.min_drift_span_s)
             threading.Thread(target=self._rehandshake, daemon=True).start()
             return
 

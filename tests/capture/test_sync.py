@@ -192,3 +192,24 @@ def test_failed_handshake_releases_the_port(box):
     box.silent = False
     dev = SyncBox(str(box.link_path), sync_rounds=1)  # before: "could not exclusively lock port"
     dev.close()
+
+
+def test_clock_refitted_from_scratch_after_replug(box):
+    # A USB box loses power when unplugged (an Arduino also resets on open): its clock restarts,
+    # so the round trips of the previous boot must not be mixed into the new fit.
+    dev = SyncBox(str(box.link_path), sync_rounds=10)
+    try:
+        box.disconnect()
+        deadline = time.monotonic() + 3
+        while dev.connected and time.monotonic() < deadline:
+            time.sleep(0.02)
+        box.clock_offset_us = 1_000_000  # rebooted
+        box.replug()
+        deadline = time.monotonic() + 5
+        while not (dev.connected and dev.stats.reconnects == 1) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)  # handshake
+        now = time.monotonic()
+        assert dev.clock.to_host(box.box_us(now)) == pytest.approx(now, abs=0.002)
+    finally:
+        dev.close()
