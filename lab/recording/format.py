@@ -41,6 +41,31 @@ def segment_path(run_dir: Path, eye: str, segment: int, codec: Codec = "HFYU") -
     return run_dir / eye / f"seg_{segment:05d}{VIDEO_SUFFIX[codec]}"
 
 
+def avi_frame_count(path: Path) -> int:
+    """How many whole video frames an AVI segment holds, from its chunk headers alone.
+
+    Meant for a file cut short (a killed writer, a full disk): a frame whose bytes are not all on
+    disk is not counted, where OpenCV would decode it and return it damaged as a good frame.
+    """
+    if not path.exists():
+        return 0
+    size, pos, count = path.stat().st_size, 0, 0
+    with open(path, "rb") as f:
+        while pos + 8 <= size:
+            f.seek(pos)
+            header = f.read(8)
+            tag, length = header[:4], int.from_bytes(header[4:], "little")
+            if tag in (b"RIFF", b"LIST"):  # step inside: a killed writer never wrote their sizes
+                pos += 12
+                continue
+            if pos + 8 + length > size:
+                break
+            if tag[:2].isdigit() and tag[2:] in (b"dc", b"db") and length > 0:
+                count += 1
+            pos += 8 + length + (length & 1)
+    return count
+
+
 class VideoFormat(BaseModel):
     """How the frames are stored."""
 

@@ -117,18 +117,21 @@ class RunReader:
             )
         index = self.frame_index()
         caps: dict[str, cv2.VideoCapture | _RawReader] = {}
+        whole: dict[str, int] = {}
         current = -1
         try:
-            for meta, segment, _ in index:
+            for meta, segment, at in index:
                 if segment != current:
                     for cap in caps.values():
                         cap.release()
                     caps = {e: self._open(e, segment) for e in fmt.EYES}
+                    whole = self._whole_frames(segment)
                     current = segment
                 images: list[np.ndarray] = []
                 for eye in fmt.EYES:
-                    ok, image = caps[eye].read()
-                    if not ok:
+                    torn = eye in whole and at >= whole[eye]
+                    ok, image = (False, None) if torn else caps[eye].read()
+                    if not ok or image is None:
                         self._lost_tail(meta)
                         return
                     images.append(image)
@@ -146,6 +149,16 @@ class RunReader:
         if not cap.isOpened() and self.status == "complete":
             raise OSError(f"{path}: cannot open the video segment of a complete run")
         return cap
+
+    def _whole_frames(self, segment: int) -> dict[str, int]:
+        """Per eye, the frames a video segment of an unclosed or failed run holds in full."""
+        codec = self.manifest.video.codec
+        if codec != "HFYU" or self.status == "complete":
+            return {}  # a raw reader drops a short frame itself; a complete run was closed
+        return {
+            e: fmt.avi_frame_count(fmt.segment_path(self.run_dir, e, segment, codec))
+            for e in fmt.EYES
+        }
 
     def _lost_tail(self, meta: FrameMeta) -> None:
         if self.status == "complete":

@@ -158,3 +158,26 @@ def test_a_run_without_video_keeps_timing_and_refuses_replay(tmp_path) -> None:
     assert not (tmp_path / "run" / "left").exists()
     with pytest.raises(ConfigError, match="without video"):
         next(iter(reader.frames()))
+
+
+def test_torn_last_video_frame_of_a_killed_run_is_dropped(tmp_path):
+    # A writer killed (or a power cut) in the middle of a frame leaves part of its chunk on disk;
+    # OpenCV decodes that part and returns a damaged image as a good frame.
+    rng = np.random.default_rng(3)
+    sent = [noisy_pair(k, rng) for k in range(10)]
+    run = tmp_path / "run"
+    with Recorder(run, fps=30) as rec:
+        for f in sent:
+            rec.write_frame(f)
+    manifest = json.loads((run / "manifest.json").read_text())
+    manifest.update(status="running", writer_host="another-host")  # as if killed mid-run
+    (run / "manifest.json").write_text(json.dumps(manifest))
+    segment = run / "left" / "seg_00000.avi"
+    data = segment.read_bytes()
+    segment.write_bytes(data[: data.rfind(b"idx1") - 1000])  # the last frame loses 1000 bytes
+    reader = RunReader(run)
+    assert reader.status == "incomplete"
+    got = list(reader.frames())
+    assert len(got) == 9
+    for a, b in zip(sent, got, strict=False):
+        assert np.array_equal(a.left, b.left) and np.array_equal(a.right, b.right)
