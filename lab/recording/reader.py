@@ -154,7 +154,7 @@ class RunReader:
         """Per eye, the frames a video segment of an unclosed or failed run holds in full."""
         codec = self.manifest.video.codec
         if codec != "HFYU" or self.status == "complete":
-            return {}  # a raw reader drops a short frame itself; a complete run was closed
+            return {}  # a raw reader drops a short frame itself; a complete run was checked
         return {
             e: fmt.avi_frame_count(fmt.segment_path(self.run_dir, e, segment, codec))
             for e in fmt.EYES

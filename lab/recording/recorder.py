@@ -80,22 +80,28 @@ class _EyeWriter:
 
     def _run(self) -> None:
         writer: cv2.VideoWriter | _RawWriter | None = None
-        current = -1
+        current, in_segment, stopped = -1, 0, False
         try:
             while (item := self.queue.get()) is not _STOP:
                 segment, image = item
                 if segment != current:
                     if writer is not None:
-                        writer.release()
+                        done, writer = writer, None
+                        self._finish(done, current, in_segment)
                     writer = self._open(segment, image)
-                    current = segment
+                    current, in_segment = segment, 0
                 writer.write(image)
+                in_segment += 1
                 self.written += 1
+            stopped = True
+            if writer is not None:
+                done, writer = writer, None
+                self._finish(done, current, in_segment)
         except BaseException as err:  # reported by the recorder on the next call
             self.error = err
             log.error("recording %s: writer stopped: %s", self.eye, err)
-            while self.queue.get() is not _STOP:  # keep draining so callers never block forever
-                pass
+            while not stopped:  # keep draining so callers never block forever
+                stopped = self.queue.get() is _STOP
         finally:
             if writer is not None:
                 writer.release()
@@ -110,6 +116,16 @@ class _EyeWriter:
         if not writer.isOpened():
             raise OSError(f"cannot open {path} for {self.codec} video")
         return writer
+
+    def _finish(self, writer: cv2.VideoWriter | _RawWriter, segment: int, frames: int) -> None:
+        """Close a segment and check it holds every frame: VideoWriter only logs a failed write."""
+        writer.release()
+        if self.codec == "raw":
+            return  # a failed write raised already
+        path = fmt.segment_path(self.run_dir, self.eye, segment, self.codec)
+        found = fmt.avi_frame_count(path)
+        if found < frames:
+            raise OSError(f"{path}: {found} of {frames} frames written (disk full?)")
 
     def close(self) -> None:
         self.queue.put(_STOP)

@@ -181,3 +181,42 @@ def test_torn_last_video_frame_of_a_killed_run_is_dropped(tmp_path):
     assert len(got) == 9
     for a, b in zip(sent, got, strict=False):
         assert np.array_equal(a.left, b.left) and np.array_equal(a.right, b.right)
+
+
+FILLER = textwrap.dedent(
+    """
+    import resource, signal, sys, numpy as np
+    from lab.recording import Recorder
+    from protocol.records import FrameMeta, StereoFrame
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # past the limit a write fails with EFBIG
+    resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[3]), resource.RLIM_INFINITY))
+    rng = np.random.default_rng(0)
+    with Recorder(sys.argv[1], fps=30, codec=sys.argv[2], segment_frames=20) as rec:
+        for k in range(int(sys.argv[4])):
+            img = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+            rec.write_frame(StereoFrame(img, img.copy(), FrameMeta(k, k / 30, k / 30)))
+    """
+)
+
+
+def fill_disk(run: Path, codec: str, max_file_bytes: int, frames: int) -> None:
+    """Record in a child whose files may not grow past `max_file_bytes` (a disk filling up)."""
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    args = [sys.executable, "-c", FILLER, str(run), codec, str(max_file_bytes), str(frames)]
+    subprocess.run(args, env=env, cwd=REPO, capture_output=True, timeout=60)
+
+
+@pytest.mark.parametrize("frames", [30, 15])  # found at the next segment / at the close
+def test_video_writer_failing_mid_segment_aborts_the_run(tmp_path, frames):
+    # OpenCV's VideoWriter only logs a failed write; the run was marked complete with 30 frames
+    # logged and 8 in the video, and reading it then raised.
+    run = tmp_path / "run"
+    fill_disk(run, "HFYU", 500_000, frames)
+    reader = RunReader(run)
+    assert reader.status == "aborted"
+    assert f"of {min(frames, 20)} frames written" in reader.manifest.reason
+    rng = np.random.default_rng(0)
+    got = list(reader.frames())
+    assert 1 <= len(got) < 20
+    for f in got:
+        assert np.array_equal(f.left, rng.integers(0, 256, (120, 160, 3), dtype=np.uint8))
