@@ -235,15 +235,28 @@ class Recorder:
         """Finish the video files, then mark the run complete or aborted (with the reason)."""
         if self._closed:
             return
-        self.write_event(Event(time.monotonic(), "recording_closed", f"{status} {reason}".strip()))
+        failed: list[str] = []  # a full disk must not keep the run from being marked
+        try:
+            self.write_event(
+                Event(time.monotonic(), "recording_closed", f"{status} {reason}".strip())
+            )
+        except OSError as err:
+            failed.append(f"{fmt.EVENTS}: {err}")
         self._closed = True
         for eye in self._eyes:
             eye.close()
-        for f in self._files.values():
-            f.close()
+        for name, f in self._files.items():
+            try:
+                f.close()
+            except OSError as err:
+                failed.append(f"{name}: {err}")
         errors = [f"{e.eye}: {e.error}" for e in self._eyes if e.error is not None]
         if errors and status == "complete":
             status, reason = "aborted", "video writer failed: " + "; ".join(errors)
+        if failed:
+            log.error("recording %s: %s", self.run_dir, "; ".join(failed))
+            if status == "complete":
+                status, reason = "aborted", "writing records failed: " + "; ".join(failed)
         self.manifest.status = status
         self.manifest.reason = reason
         self.manifest.t_end_host_s = time.monotonic()

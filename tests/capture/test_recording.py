@@ -220,3 +220,14 @@ def test_video_writer_failing_mid_segment_aborts_the_run(tmp_path, frames):
     assert 1 <= len(got) < 20
     for f in got:
         assert np.array_equal(f.left, rng.integers(0, 256, (120, 160, 3), dtype=np.uint8))
+
+
+def test_disk_full_on_a_record_file_still_closes_the_run_aborted(tmp_path):
+    # The append that failed raised again from close()'s own closing event, so the run was left
+    # marked running, its files and writer threads open.
+    run = tmp_path / "run"
+    fill_disk(run, "none", 4000, 1000)
+    reader = RunReader(run)
+    assert reader.manifest.status == "aborted"
+    assert "File too large" in reader.manifest.reason
+    assert 0 < len(reader.frame_index()) < 1000
