@@ -34,6 +34,7 @@ log = logging.getLogger(__name__)
 
 _MAX_PLAUSIBLE_LATENCY_S = 1.0
 _FAILURES_BEFORE_LOST = 10
+_STOP_WAIT_S = 5.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -115,11 +116,18 @@ class OpenCVGrabber:
         self._thread.start()
 
     def stop(self) -> None:
-        """Stop the thread and release the device."""
+        """Stop the thread and release the device (the thread releases it once it has started)."""
         self._stop.set()
+        if self._thread.ident is None:
+            self._cap.release()
+            return
+        self._thread.join(timeout=_STOP_WAIT_S)
         if self._thread.is_alive():
-            self._thread.join(timeout=5.0)
-        self._cap.release()
+            log.warning(
+                "%s: capture thread still in grab() after %.0f s; released when it returns",
+                self.settings.device,
+                _STOP_WAIT_S,
+            )
 
     def _stamp(self, t_receive_s: float) -> float:
         if self.settings.api != cv2.CAP_V4L2:
@@ -162,6 +170,8 @@ class OpenCVGrabber:
         except BaseException as err:  # handed to the reader thread, which raises it
             self.error = err
             log.error("%s: capture thread stopped: %s", self.settings.device, err)
+        finally:  # here, never beside a grab() in progress
+            self._cap.release()
 
 
 class V4L2StereoCamera:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+import time
 from pathlib import Path
 
 import cv2
@@ -97,3 +99,39 @@ def test_no_pair_within_timeout_is_no_frames_error(tmp_path):
             cam.read(0.05)
     finally:
         cam.close()
+
+
+class BlockingCapture:
+    """A device whose grab blocks (no signal: OpenCV's V4L2 select waits 10 s by default)."""
+
+    def __init__(self) -> None:
+        self.unblock = threading.Event()
+        self.in_grab = False
+        self.released = threading.Event()
+        self.released_during_grab = False
+
+    def grab(self) -> bool:
+        self.in_grab = True
+        self.unblock.wait(10.0)
+        self.in_grab = False
+        return False
+
+    def release(self) -> None:
+        self.released_during_grab |= self.in_grab
+        self.released.set()
+
+
+def test_stop_never_releases_a_device_its_thread_is_still_grabbing(monkeypatch):
+    # Releasing a VideoCapture while another thread is inside grab() frees what grab() uses.
+    from drivers.cameras import v4l2
+
+    cap = BlockingCapture()
+    monkeypatch.setattr(v4l2, "open_capture", lambda settings: cap)
+    monkeypatch.setattr(v4l2, "_STOP_WAIT_S", 0.1)
+    grabber = v4l2.OpenCVGrabber(v4l2.GrabberSettings("/dev/video-x", W, H, "YUYV", 30), print)
+    grabber.start()
+    time.sleep(0.05)
+    grabber.stop()  # gives up waiting: the thread is inside grab()
+    cap.unblock.set()
+    assert cap.released.wait(2.0)  # by the thread, once grab() returned
+    assert not cap.released_during_grab
