@@ -107,6 +107,7 @@ class OpenCVGrabber:
         self.ended = False
         self.frames = 0
         self.receive_stamped = 0
+        self._last_stamp_s = float("-inf")
         self._thread = threading.Thread(
             target=self._run, name=f"grab:{settings.device}", daemon=True
         )
@@ -130,14 +131,17 @@ class OpenCVGrabber:
             )
 
     def _stamp(self, t_receive_s: float) -> float:
-        if self.settings.api != cv2.CAP_V4L2:
-            self.receive_stamped += 1
-            return t_receive_s
-        t_driver_s = self._cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
-        if 0.0 <= t_receive_s - t_driver_s < _MAX_PLAUSIBLE_LATENCY_S:
-            return t_driver_s
-        self.receive_stamped += 1  # zero, realtime clock or another time base: not comparable
-        return t_receive_s
+        """The frame's time: the buffer's if plausible, else the receive time; never decreasing."""
+        t_s, from_driver = t_receive_s, False
+        if self.settings.api == cv2.CAP_V4L2:
+            t_driver_s = self._cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+            if 0.0 <= t_receive_s - t_driver_s < _MAX_PLAUSIBLE_LATENCY_S:
+                t_s, from_driver = t_driver_s, True
+        if not from_driver:
+            self.receive_stamped += 1  # zero, realtime clock or another time base: not comparable
+        # a receive-stamped stale frame is later than the buffer time of the fresh one after it
+        self._last_stamp_s = max(t_s, self._last_stamp_s)
+        return self._last_stamp_s
 
     def _run(self) -> None:
         period = 1.0 / self.settings.fps

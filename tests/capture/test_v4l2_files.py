@@ -135,3 +135,46 @@ def test_stop_never_releases_a_device_its_thread_is_still_grabbing(monkeypatch):
     cap.unblock.set()
     assert cap.released.wait(2.0)  # by the thread, once grab() returned
     assert not cap.released_during_grab
+
+
+class ScriptedCapture:
+    """A V4L2 device whose buffer timestamps lag their dequeue by the scripted amounts (s)."""
+
+    def __init__(self, lags_s: list[float]) -> None:
+        self.lags_s = list(lags_s)
+        self.t_driver_ms = 0.0
+
+    def grab(self) -> bool:
+        if not self.lags_s:
+            time.sleep(0.01)
+            return False
+        self.t_driver_ms = (time.monotonic() - self.lags_s.pop(0)) * 1000.0
+        return True
+
+    def retrieve(self) -> tuple[bool, np.ndarray]:
+        return True, np.zeros((H, W, 3), np.uint8)
+
+    def get(self, prop: int) -> float:
+        assert prop == cv2.CAP_PROP_POS_MSEC
+        return self.t_driver_ms
+
+    def release(self) -> None:
+        pass
+
+
+def test_stamps_stay_in_order_when_stale_frames_fall_back_to_receive_time(monkeypatch):
+    # Frames queued during a 1.5 s stall get the receive time (their buffer time is implausible);
+    # the next, fresh frame's buffer time is earlier than that, and the pairer's "timestamps went
+    # backwards" then ended the capture.
+    from drivers.cameras import v4l2
+
+    monkeypatch.setattr(v4l2, "open_capture", lambda settings: ScriptedCapture([0.03, 1.5, 0.03]))
+    stamps: list[float] = []
+    grabber = v4l2.OpenCVGrabber(
+        v4l2.GrabberSettings("/dev/video-x", W, H, "YUYV", 30), lambda f: stamps.append(f.t_s)
+    )
+    grabber.start()
+    time.sleep(0.2)
+    grabber.stop()
+    assert len(stamps) == 3 and grabber.receive_stamped == 1
+    assert stamps == sorted(stamps)
