@@ -82,7 +82,9 @@ class CameraConfig(StrictModel):
     right_device: str | None = "/dev/video2"
     width: int = Field(default=1920, gt=0)
     height: int = Field(default=1080, gt=0)
-    fourcc: str = Field(default="MJPG", min_length=4, max_length=4)
+    fourcc: str = Field(
+        default="YUYV", min_length=4, max_length=4, description="YUYV: lossless, ~1 ms to BGR"
+    )
     fps: float = Field(default=30.0, gt=0, le=240)
     buffer_count: int = Field(default=4, ge=1, le=32)
     pair_tolerance_s: float | None = Field(

@@ -61,6 +61,7 @@ def test_rig_config_errors_and_defaults(tmp_path: Path) -> None:
         load_model(RigConfig, tmp_path / "missing.yaml")
     rig = RigConfig()
     assert rig.cameras.pairing_tolerance_s == pytest.approx(1 / 60)
+    assert rig.cameras.fourcc == "YUYV"  # the grabber's native lossless mode, not MJPG
     save_model(rig, path)
     assert load_model(RigConfig, path) == rig
 
