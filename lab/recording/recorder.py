@@ -1,5 +1,10 @@
 """Writes a run folder as the run happens: manifest first, then append-only, flushed records.
 
+Flushing hands every record to the OS at once, so a killed process loses nothing written; a
+background thread also fsyncs the record files and the open video segments every
+`sync_interval_s` (1 s), so a power cut loses at most about that much of the run, not the OS's
+writeback window (up to 30 s on Linux). The syncer never holds up the writers.
+
 Frames go through a bounded queue to one writer thread per eye (OpenCV's encoder releases the
 GIL, so the two eyes encode in parallel). Codec "HFYU" (HuffYUV in AVI) halves the size for about
 half a core per 1080p30 eye; codec "raw" appends the BGR bytes (no CPU, 373 MB/s for stereo
@@ -50,6 +55,15 @@ def software_versions() -> dict[str, str]:
     }
 
 
+def fsync_path(path: Path) -> None:
+    """Put a file's written data on disk (Linux syncs the file, whichever descriptor asks)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 class _RawWriter:
     """Appends frames' bytes to a file, flushing each one."""
 
@@ -75,6 +89,7 @@ class _EyeWriter:
         self.queue: queue.Queue[tuple[int, np.ndarray] | None] = queue.Queue(maxsize=max_queue)
         self.error: BaseException | None = None
         self.written = 0
+        self.open_path: Path | None = None  # the segment being written, for the syncer
         self._thread = threading.Thread(target=self._run, name=f"record:{eye}", daemon=True)
         self._thread.start()
 
@@ -108,6 +123,7 @@ class _EyeWriter:
 
     def _open(self, segment: int, image: np.ndarray) -> cv2.VideoWriter | _RawWriter:
         path = fmt.segment_path(self.run_dir, self.eye, segment, self.codec)
+        self.open_path = path
         if self.codec == "raw":
             return _RawWriter(path)
         h, w = image.shape[:2]
@@ -118,11 +134,14 @@ class _EyeWriter:
         return writer
 
     def _finish(self, writer: cv2.VideoWriter | _RawWriter, segment: int, frames: int) -> None:
-        """Close a segment and check it holds every frame: VideoWriter only logs a failed write."""
+        """Close a segment, put it on disk and check it holds every frame: VideoWriter only logs
+        a failed write."""
         writer.release()
+        self.open_path = None
+        path = fmt.segment_path(self.run_dir, self.eye, segment, self.codec)
+        fsync_path(path)
         if self.codec == "raw":
             return  # a failed write raised already
-        path = fmt.segment_path(self.run_dir, self.eye, segment, self.codec)
         found = fmt.avi_frame_count(path)
         if found < frames:
             raise OSError(f"{path}: {found} of {frames} frames written (disk full?)")
@@ -146,6 +165,7 @@ class Recorder:
         max_queue_frames: int = 16,
         block_when_full: bool = True,
         notes: dict[str, Any] | None = None,
+        sync_interval_s: float = 1.0,
     ) -> None:
         self.run_dir = Path(run_dir)
         if self.run_dir.exists() and any(self.run_dir.iterdir()):
@@ -181,6 +201,26 @@ class Recorder:
             if codec == "none"
             else [_EyeWriter(self.run_dir, eye, fps, max_queue_frames, codec) for eye in fmt.EYES]
         )
+        self._stop_sync = threading.Event()
+        self._syncer = threading.Thread(
+            target=self._sync_loop, args=(sync_interval_s,), name="record:sync", daemon=True
+        )
+        self._syncer.start()
+
+    def _sync_loop(self, interval_s: float) -> None:
+        """fsync the record files and the open video segments every `interval_s`."""
+        warned = False
+        while not self._stop_sync.wait(interval_s):
+            paths = [p for p in (e.open_path for e in self._eyes) if p is not None]
+            try:
+                for f in self._files.values():
+                    os.fsync(f.fileno())
+                for path in paths:
+                    fsync_path(path)
+            except (OSError, ValueError) as err:  # a write error also surfaces on the writers
+                if not warned:
+                    log.warning("recording %s: fsync failed: %s", self.run_dir, err)
+                    warned = True
 
     def _write_manifest(self) -> None:
         atomic_write_text(self.run_dir / fmt.MANIFEST, self.manifest.model_dump_json(indent=2))
@@ -243,11 +283,17 @@ class Recorder:
         except OSError as err:
             failed.append(f"{fmt.EVENTS}: {err}")
         self._closed = True
+        self._stop_sync.set()
+        self._syncer.join()
         for eye in self._eyes:
             eye.close()
         for name, f in self._files.items():
             try:
-                f.close()
+                try:
+                    f.flush()
+                    os.fsync(f.fileno())
+                finally:
+                    f.close()
             except OSError as err:
                 failed.append(f"{name}: {err}")
         errors = [f"{e.eye}: {e.error}" for e in self._eyes if e.error is not None]

@@ -16,6 +16,7 @@ import pytest
 
 from drivers.cameras import iter_frames
 from lab.recording import Recorder, RunReader
+from lab.recording import format as fmt
 from lab.recording.replay import ReplayRobotFeedback, ReplayStereoCamera
 from protocol.errors import ConfigError
 from protocol.pose import Pose
@@ -231,3 +232,30 @@ def test_disk_full_on_a_record_file_still_closes_the_run_aborted(tmp_path):
     assert reader.manifest.status == "aborted"
     assert "File too large" in reader.manifest.reason
     assert 0 < len(reader.frame_index()) < 1000
+
+
+@pytest.mark.parametrize("codec", ["HFYU", "raw"])
+def test_records_and_open_video_segment_are_fsynced_while_the_run_goes_on(
+    tmp_path, monkeypatch, codec
+):
+    # Flushed records reach the OS at once but the disk only after its writeback window (up to
+    # 30 s on Linux), which a power cut loses; the recorder fsyncs them every sync_interval_s.
+    synced: set[str] = set()
+    real_fsync = os.fsync
+
+    def spy(fd: int) -> None:
+        synced.add(Path(os.readlink(f"/proc/self/fd/{fd}")).name)
+        real_fsync(fd)
+
+    monkeypatch.setattr("lab.recording.recorder.os.fsync", spy)
+    rng = np.random.default_rng(0)
+    rec = Recorder(tmp_path / "run", fps=30, segment_frames=100, codec=codec, sync_interval_s=0.05)
+    with rec:
+        rec.write_frame(noisy_pair(0, rng))
+        rec.write_robot(RobotSample(0.0, 5.0, Pose.from_position(np.zeros(3)), 0))
+        segment = fmt.segment_path(tmp_path / "run", "left", 0, codec).name
+        deadline = time.monotonic() + 5.0
+        wanted = {fmt.FRAMES, fmt.ROBOT, fmt.TRACKS, fmt.EVENTS, segment}
+        while not wanted <= synced and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert wanted <= synced, f"fsynced during the run: {sorted(synced)}"
