@@ -110,15 +110,19 @@ def detect_corners(image: np.ndarray, board: Board) -> np.ndarray | None:
     return _find_sb(grey, board)
 
 
-def match_order(left_px: np.ndarray, right_px: np.ndarray) -> np.ndarray:
+def match_order(left_px: np.ndarray, right_px: np.ndarray, board: Board) -> np.ndarray:
     """Right corners re-ordered so they correspond to the left ones.
 
-    A chessboard's corner order is only defined up to a 180 degree turn; in a stereo pair both views
-    see the board nearly the same way, so the order whose first-to-last direction agrees is kept.
+    A chessboard's corner order is only defined up to a 180 degree turn (a 90 degree one for a
+    square pattern); in a stereo pair both views see the board nearly the same way, so the turn
+    whose corners, each set about its centroid, lie closest to the left ones is kept.
     """
-    d_left = left_px[-1] - left_px[0]
-    d_right = right_px[-1] - right_px[0]
-    return right_px if float(d_left @ d_right) >= 0 else right_px[::-1].copy()
+    grid = np.asarray(right_px).reshape(board.rows, board.cols, 2)
+    left_centred = left_px - left_px.mean(axis=0)
+    turns = (0, 1, 2, 3) if board.cols == board.rows else (0, 2)
+    candidates = [np.rot90(grid, k).reshape(-1, 2) for k in turns]
+    costs = [float(np.sum((c - c.mean(axis=0) - left_centred) ** 2)) for c in candidates]
+    return candidates[int(np.argmin(costs))].copy()
 
 
 def detect_pair(
@@ -128,5 +132,5 @@ def detect_pair(
     left_px = detect_corners(left, board)
     right_px = detect_corners(right, board)
     if left_px is not None and right_px is not None:
-        right_px = match_order(left_px, right_px)
+        right_px = match_order(left_px, right_px, board)
     return left_px, right_px

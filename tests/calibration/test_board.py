@@ -5,8 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lab.calibration.board import Board, match_order
+from calibration.synthetic import Renderer, board_pose, make_calibration
+from lab.calibration.board import Board, detect_pair, match_order
+from lab.calibration.routine import correspondence_problem
 from protocol.errors import ConfigError
+from tracking.geometry import StereoGeometry
 
 
 def test_parse_pattern() -> None:
@@ -33,6 +36,24 @@ def test_degenerate_pattern_and_square() -> None:
 
 
 def test_match_order_flips_reversed_right_view() -> None:
-    left = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 1.0]])
-    assert np.array_equal(match_order(left, left[::-1] + 0.1), left + 0.1)
-    assert np.array_equal(match_order(left, left + 0.1), left + 0.1)
+    board = Board(3, 2, 1.0)
+    left = board.object_points()[:, :2] @ np.array([[1.0, 0.2], [-0.1, 1.0]])
+    assert np.array_equal(match_order(left, left[::-1] + 0.1, board), left + 0.1)
+    assert np.array_equal(match_order(left, left + 0.1, board), left + 0.1)
+
+
+@pytest.mark.parametrize("roll_deg", [0.0, 45.0, 315.0])
+def test_a_square_pattern_is_matched_at_any_roll(roll_deg: float) -> None:
+    # a square pattern's corner order is defined only up to a 90 degree turn; at a 45 degree
+    # roll the two views' detections came a quarter turn apart, and every pose of the
+    # camera-to-robot routine was lost to "left/right corners disagree" (59 px)
+    board = Board(6, 6, 3.0)
+    calibration = make_calibration(size=(960, 540), focal_px=900.0, baseline_mm=5.0)
+    left_img, right_img = Renderer(calibration, board, px_per_mm=10.0).render(
+        *board_pose(
+            board, np.array([0.0, 0.0, 100.0]), np.array([0.05, -0.05, np.radians(roll_deg)])
+        )
+    )
+    left, right = detect_pair(left_img, right_img, board)
+    assert left is not None and right is not None
+    assert correspondence_problem(StereoGeometry(calibration), left, right, board) == ""
