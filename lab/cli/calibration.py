@@ -9,6 +9,7 @@ import typer
 
 from lab.calibration.board import Board
 from lab.calibration.stereo import StereoCalibrationResult, calibrate_stereo_images
+from lab.cli.bars import progress_bars
 from lab.cli.paths import writable_file
 
 
@@ -24,13 +25,11 @@ def calibrate_stereo(
     """Calibrate both cameras and the stereo pose; write the calibration and a summary beside it."""
     board = Board.parse(pattern, square)
     writable_file(out)
-    result = calibrate_stereo_images(
-        images,
-        board,
-        max_view_rms_px=max_view_rms_px,
-        progress=lambda i, n: print(f"\rdetecting {i}/{n}", end="", flush=True),
-    )
-    print()
+    with progress_bars(transient=True) as bars:
+        update = bars("detecting")
+        result = calibrate_stereo_images(
+            images, board, max_view_rms_px=max_view_rms_px, progress=lambda i, n: update(i, n, "")
+        )
     summary = result.save(out)
     print_stereo_result(result, f"{out} ({summary.name})")
 

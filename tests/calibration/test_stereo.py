@@ -47,7 +47,8 @@ def test_cli_recovers_focal_and_baseline(views_dir: Path, tmp_path: Path) -> Non
             "--out", str(out)]  # fmt: skip
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
-    assert "rejected 99: board not found in the left image" in result.output
+    assert "rejected 99: board not found in the left image" in result.stdout
+    assert "detecting" not in result.stdout  # progress goes to stderr; stdout keeps the results
     cal = StereoCalibration.load(out)
     assert abs(cal.baseline_mm - TRUE.baseline_mm) / TRUE.baseline_mm < 0.01
     K, K_true = np.array(cal.K1), np.array(TRUE.K1)
