@@ -167,6 +167,12 @@ class OpenCVGrabber:
                 t_receive = time.monotonic()
                 ok, image = self._cap.retrieve()
                 if not ok or image is None:
+                    failures += 1
+                    if failures >= _FAILURES_BEFORE_LOST:
+                        raise CameraError(
+                            f"{self.settings.device}: {failures} frames in a row could not be "
+                            f"decoded (pixel format {self.settings.fourcc!r} garbled or unsupported?)"
+                        )
                     continue
                 failures = 0
                 self._on_frame(SideFrame(self._stamp(t_receive), self.frames, image, t_receive))

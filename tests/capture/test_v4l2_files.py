@@ -10,7 +10,13 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.cameras import DeviceMissingError, FormatNotSupportedError, NoFramesError, iter_frames
+from drivers.cameras import (
+    CameraError,
+    DeviceMissingError,
+    FormatNotSupportedError,
+    NoFramesError,
+    iter_frames,
+)
 from drivers.cameras.v4l2 import V4L2StereoCamera
 from protocol.rig import CameraConfig
 
@@ -178,3 +184,30 @@ def test_stamps_stay_in_order_when_stale_frames_fall_back_to_receive_time(monkey
     grabber.stop()
     assert len(stamps) == 3 and grabber.receive_stamped == 1
     assert stamps == sorted(stamps)
+
+
+class UndecodableCapture(ScriptedCapture):
+    """A device that delivers buffers that never decode (a garbled or unsupported format)."""
+
+    def __init__(self) -> None:
+        super().__init__([0.01] * 1000)
+
+    def retrieve(self) -> tuple[bool, None]:
+        time.sleep(0.001)
+        return False, None
+
+
+def test_frames_that_never_decode_end_the_capture_with_a_clear_error(monkeypatch):
+    # Only failed grabs were counted: a device whose every buffer failed to decode streamed
+    # nothing and never reported it, so the reader saw only "no stereo pair".
+    from drivers.cameras import v4l2
+
+    monkeypatch.setattr(v4l2, "open_capture", lambda settings: UndecodableCapture())
+    grabber = v4l2.OpenCVGrabber(v4l2.GrabberSettings("/dev/video-x", W, H, "YUYV", 30), print)
+    grabber.start()
+    deadline = time.monotonic() + 2.0
+    while grabber.error is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    grabber.stop()
+    assert isinstance(grabber.error, CameraError)
+    assert "could not be decoded" in str(grabber.error) and grabber.frames == 0
