@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import logging
@@ -341,10 +342,11 @@ def run_camera_to_robot(
     start = robot.current_pose().pose
     poses = [start.with_position(p) for p in pose_set.positions_mm]
     _check_targets(poses, speed_mm_s, safety)
-    done = read_journal(journal, pose_set) if journal is not None and resume else {}
+    setup = setup_key(geometry, board)
+    done = read_journal(journal, pose_set, setup) if journal is not None and resume else {}
     if journal is not None:  # started afresh, or rewritten without a torn last line
         Path(journal).parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(journal, "".join(_journal_line(done[i]) for i in sorted(done)))
+        atomic_write_text(journal, "".join(_journal_line(done[i], setup) for i in sorted(done)))
     if done:
         log.info("resuming: %d of %d poses already observed in %s", len(done), len(poses), journal)
     observations = []
@@ -358,7 +360,7 @@ def run_camera_to_robot(
         centre, n, reason = observe_frame(geometry, frame.left, frame.right, board)
         observations.append(PoseObservation(i, pose, reported, centre, n, reason))
         if journal is not None:
-            append_journal(journal, observations[-1])
+            append_journal(journal, observations[-1], setup)
         if reason:
             log.warning("pose %d: %s", i, reason)
         if progress is not None:
@@ -375,9 +377,17 @@ def _pose_from(values: list[float] | None) -> Pose | None:
     return None if values is None else Pose(tuple(values[:3]), tuple(values[3:7]))  # type: ignore[arg-type]
 
 
-def _journal_line(obs: PoseObservation) -> str:
+def setup_key(geometry: StereoGeometry, board: Board) -> str:
+    """A digest of what turns corner pixels into board centres: the stereo calibration and board."""
+    stereo = geometry.calibration.model_dump(mode="json", exclude={"rms_px"})
+    text = json.dumps([stereo, board.cols, board.rows, board.square_mm], sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _journal_line(obs: PoseObservation, setup: str) -> str:
     record = {
         "index": obs.index,
+        "setup": setup,
         "commanded": _pose_list(obs.commanded),
         "reported": _pose_list(obs.reported),
         "centre_cam_mm": None if obs.centre_cam_mm is None else obs.centre_cam_mm.tolist(),
@@ -387,17 +397,18 @@ def _journal_line(obs: PoseObservation) -> str:
     return json.dumps(record) + "\n"
 
 
-def append_journal(path: Path, obs: PoseObservation) -> None:
+def append_journal(path: Path, obs: PoseObservation, setup: str) -> None:
     """Append one observation as a JSON line, flushed to disk: a crash loses no visited pose."""
     with Path(path).open("a", encoding="utf-8") as fh:
-        fh.write(_journal_line(obs))
+        fh.write(_journal_line(obs, setup))
         fh.flush()
         os.fsync(fh.fileno())
 
 
-def read_journal(path: Path, pose_set: PoseSet) -> dict[int, PoseObservation]:
+def read_journal(path: Path, pose_set: PoseSet, setup: str) -> dict[int, PoseObservation]:
     """The observations a journal holds, by pose index (none where it does not exist). A torn
-    last line (a crash mid-write) is skipped; a journal of another pose set is refused."""
+    last line (a crash mid-write) is skipped; a journal of another pose set, or of another
+    `setup_key` (stereo calibration or board), is refused."""
     path = Path(path)
     if not path.exists():
         return {}
@@ -416,6 +427,11 @@ def read_journal(path: Path, pose_set: PoseSet) -> dict[int, PoseObservation]:
             or not np.allclose(commanded.position_mm, pose_set.positions_mm[i], atol=1e-6)
         ):
             raise ConfigError(f"{path}: pose {i} is not this pose set's; start without resuming")
+        if d.get("setup", setup) != setup:  # a line without one predates the key
+            raise ConfigError(
+                f"{path}: pose {i} was observed with another stereo calibration or board; "
+                "start without resuming"
+            )
         centre = d["centre_cam_mm"]
         out[i] = PoseObservation(
             i, commanded, _pose_from(d["reported"]),

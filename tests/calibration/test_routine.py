@@ -157,3 +157,37 @@ def test_an_interrupted_routine_keeps_its_poses_and_resumes(tmp_path: Path) -> N
             robot, camera, geometry, other, 0.0, None,
             board=BOARD, safety=SafetyLimits(), sleep=lambda s: None, journal=journal, resume=True,
         )  # fmt: skip
+
+
+def test_resuming_with_another_stereo_calibration_or_board_is_refused(tmp_path: Path) -> None:
+    # the journal holds board centres triangulated with the stereo calibration (and the board) of
+    # the first run: mixed with centres from another one, the fit is silently inconsistent
+    pose_set = make_pose_set(
+        PoseSetSpec(centre_mm=(400, 0, 300), size_mm=(16, 10, 16), counts=(3, 2, 3))
+    )
+    robot = BoardRobot()
+    camera = BoardCamera(robot, hide_at=set())
+    journal = tmp_path / "observations.jsonl"
+
+    def interrupt_at_3(i: int, n: int, label: str) -> None:
+        if i == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_camera_to_robot(
+            robot, camera, StereoGeometry(camera.cal), pose_set, 0.0, interrupt_at_3,
+            board=BOARD, safety=SafetyLimits(), sleep=lambda s: None, journal=journal,
+        )  # fmt: skip
+    recalibrated = StereoGeometry(
+        make_calibration(size=(640, 360), focal_px=600.0, baseline_mm=5.5)
+    )
+    for geometry, board in ((recalibrated, BOARD), (StereoGeometry(camera.cal), Board(7, 4, 2.5))):
+        robot.moves.clear()
+        with pytest.raises(ConfigError, match="another stereo calibration or board"):
+            run_camera_to_robot(
+                robot, camera, geometry, pose_set, 0.0, None,
+                board=board, safety=SafetyLimits(), sleep=lambda s: None, journal=journal,
+                resume=True,
+            )  # fmt: skip
+        assert robot.moves == []
+    assert len(journal.read_text().splitlines()) == 3  # the journal is kept as it was
