@@ -38,7 +38,7 @@ def fresh_frame(
     while frame.meta.t_s < not_before_s and skipped < max_skip:
         frame = camera.read(timeout_s)
         skipped += 1
-    if skipped == max_skip:
+    if frame.meta.t_s < not_before_s:
         log.warning("camera timestamps stay before the settle time; using the latest pair")
     return frame
 
