@@ -63,3 +63,21 @@ def test_missing_file_says_how_to_get_it(tmp_path: Path) -> None:
 def test_default_dir_follows_environment(monkeypatch, tmp_path: Path) -> None:
     monkeypatch.setenv(weights.ENV_DIR, str(tmp_path))
     assert weights.default_path("online") == tmp_path / "scaled_online.pth"
+
+
+def test_failed_first_download_is_not_recorded(source: Path, tmp_path: Path) -> None:
+    """A download that does not load is neither trusted nor kept, so a retry can succeed."""
+    bad = tmp_path / "bad.pth"
+    bad.write_bytes(b"<html>503 Service Unavailable</html>")
+    target = tmp_path / "weights"
+    with pytest.raises(weights.WeightsError, match="cannot be read"):
+        weights.download_weights(target, ("online",), urls={"online": bad.as_uri()})
+    assert not (target / "scaled_online.pth").exists()
+    results = weights.download_weights(target, ("online",), urls={"online": source.as_uri()})
+    assert [(r.kind, r.recorded) for r in results] == [("online", True)]
+
+
+def test_download_of_the_wrong_kind_is_refused(source: Path, tmp_path: Path) -> None:
+    with pytest.raises(weights.WeightsError, match="holds the online model"):
+        weights.download_weights(tmp_path, ("offline",), urls={"offline": source.as_uri()})
+    assert not (tmp_path / weights.MANIFEST).exists()

@@ -1,7 +1,7 @@
 """Official CoTracker3 checkpoints: download, record size + sha256, verify and load strictly.
 
-The checksums are recorded on first download in ``cotracker3_weights.json`` beside the files
-(trust on first use); later checks compare against that record.
+The checksums are recorded in ``cotracker3_weights.json`` beside the files on the first download
+that loads strictly as its kind (trust on first use); later checks compare against that record.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import json
 import logging
 import os
 import urllib.request
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -192,8 +192,9 @@ def download_weights(
 ) -> list[WeightsCheck]:
     """Fetch the official checkpoints into ``directory``, record and verify them.
 
-    A file already present is kept (and verified) unless ``force``. The first download records
-    its size and sha256 in the manifest; later downloads must match the record.
+    A file already present is kept (and verified) unless ``force``. A file is recorded in the
+    manifest (size, sha256) only once it loads strictly as the expected kind; a fresh download
+    that does not is deleted. Later downloads must match the record.
     """
     directory = Path(directory) if directory is not None else default_dir()
     directory.mkdir(parents=True, exist_ok=True)
@@ -202,17 +203,25 @@ def download_weights(
     results = []
     for kind in kinds:
         dest = directory / FILENAMES[kind]
-        if force or not dest.is_file():
+        fetched = force or not dest.is_file()
+        if fetched:
             _fetch(urls[kind], dest)
-        if dest.name not in manifest:
-            manifest[dest.name] = {
-                "size": dest.stat().st_size,
-                "sha256": sha256_of(dest),
-                "url": urls[kind],
-            }
+        try:
+            check = check_weights(dest)
+            if check.kind != kind:
+                raise WeightsError(
+                    f"{dest}: holds the {check.kind} model, not the {kind} one ({urls[kind]})"
+                )
+        except WeightsError:
+            if fetched:
+                dest.unlink(missing_ok=True)
+            raise
+        if not check.recorded:
+            manifest[dest.name] = {"size": check.size, "sha256": check.sha256, "url": urls[kind]}
             _write_manifest(directory, manifest)
-            log.info("recorded %s (%d bytes)", dest, manifest[dest.name]["size"])
-        results.append(check_weights(dest))
+            log.info("recorded %s (%d bytes)", dest, check.size)
+            check = replace(check, recorded=True)
+        results.append(check)
     return results
 
 
