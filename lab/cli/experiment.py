@@ -15,7 +15,7 @@ from lab.cli.paths import fresh_runs_dir, writable_dir, writable_file
 from lab.demo import run_demo
 from lab.experiment import run_plan
 from lab.rig import open_rig
-from lab.session import calibrate_rig, calibrate_stereo_rig, evaluate_session
+from lab.session import JOURNAL, calibrate_rig, calibrate_stereo_rig, evaluate_session
 from protocol.io import load_model
 from protocol.plan import ExperimentPlan
 from protocol.rig import RigConfig
@@ -41,6 +41,14 @@ def calibrate(
     """Run the 125-pose camera-to-robot calibration (checkerboard on the flange)."""
     config = load_model(RigConfig, rig_path)
     writable_dir(out)
+    journal = out / JOURNAL
+    if not resume and journal.is_file() and journal.stat().st_size > 0:
+        with journal.open(encoding="utf-8", errors="replace") as fh:
+            n = sum(1 for line in fh if line.strip())
+        raise FileExistsError(
+            f"{journal} holds {n} poses of an earlier routine: --resume goes on from them; "
+            "to start afresh, remove it or choose another --out"
+        )
     with open_rig(config, _confirm) as rig, progress_bars() as bars:
         fit = calibrate_rig(rig, out, progress=bars("calibration"), resume=resume)
     held = fit.held_out

@@ -110,6 +110,13 @@ def test_bad_output_paths_and_backends_are_refused_before_the_rig_opens(
     code, err = _main(monkeypatch, capsys, "run", "--rig", str(rig), "--plan", str(plan),
                       "--out", str(tmp_path / "s"))  # fmt: skip
     assert code == 2 and "already holds runs" in err
+    # a calibration started afresh truncated the journal: a forgotten --resume lost its poses
+    calib = tmp_path / "calib"
+    calib.mkdir()
+    (calib / "observations.jsonl").write_text('{"index": 0}\n{"index": 1}\n')
+    code, err = _main(monkeypatch, capsys, "calibrate", "--rig", str(rig), "--out", str(calib))
+    assert code == 2 and "holds 2 poses of an earlier routine: --resume" in err
+    assert (calib / "observations.jsonl").read_text().count("\n") == 2
 
 
 def test_validation_errors_are_flattened_to_one_line() -> None:
