@@ -419,23 +419,32 @@ def read_journal(path: Path, pose_set: PoseSet, setup: str) -> dict[int, PoseObs
         except json.JSONDecodeError:
             log.warning("%s: line %d is torn; that pose is observed again", path, n)
             continue
-        i = int(d["index"])
-        commanded = _pose_from(d["commanded"])
+        try:
+            i = int(d["index"])
+            commanded = _pose_from(d["commanded"])
+            centre = d["centre_cam_mm"]
+            obs = PoseObservation(
+                i, commanded, _pose_from(d["reported"]),
+                None if centre is None else np.asarray(centre, dtype=float),
+                int(d["n_corners"]), str(d["reason"]),
+            )  # fmt: skip
+        except (KeyError, TypeError, ValueError, IndexError) as err:
+            raise ConfigError(
+                f"{path}: line {n} is not a pose observation ({type(err).__name__}: {err}); "
+                f"remove the journal or choose another --out"
+            ) from err
         if (
             not 0 <= i < len(pose_set.positions_mm)
             or commanded is None
             or not np.allclose(commanded.position_mm, pose_set.positions_mm[i], atol=1e-6)
         ):
-            raise ConfigError(f"{path}: pose {i} is not this pose set's; start without resuming")
+            raise ConfigError(
+                f"{path}: pose {i} is not this pose set's; remove the journal or choose another --out"
+            )
         if d.get("setup", setup) != setup:  # a line without one predates the key
             raise ConfigError(
                 f"{path}: pose {i} was observed with another stereo calibration or board; "
-                "start without resuming"
+                "remove the journal or choose another --out"
             )
-        centre = d["centre_cam_mm"]
-        out[i] = PoseObservation(
-            i, commanded, _pose_from(d["reported"]),
-            None if centre is None else np.asarray(centre, dtype=float),
-            int(d["n_corners"]), str(d["reason"]),
-        )  # fmt: skip
+        out[i] = obs
     return out

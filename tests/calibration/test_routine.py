@@ -157,6 +157,14 @@ def test_an_interrupted_routine_keeps_its_poses_and_resumes(tmp_path: Path) -> N
             robot, camera, geometry, other, 0.0, None,
             board=BOARD, safety=SafetyLimits(), sleep=lambda s: None, journal=journal, resume=True,
         )  # fmt: skip
+    kept = journal.read_text()
+    journal.write_text(kept + '{"index": 3}\n')  # JSON, but not an observation: was a KeyError
+    with pytest.raises(ConfigError, match=rf"line {len(pose_set) + 1} is not a pose observation"):
+        run_camera_to_robot(
+            robot, camera, geometry, pose_set, 0.0, None,
+            board=BOARD, safety=SafetyLimits(), sleep=lambda s: None, journal=journal, resume=True,
+        )  # fmt: skip
+    assert journal.read_text() == kept + '{"index": 3}\n'  # refused before it was rewritten
 
 
 def test_resuming_with_another_stereo_calibration_or_board_is_refused(tmp_path: Path) -> None:
