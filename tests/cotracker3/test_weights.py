@@ -81,3 +81,32 @@ def test_download_of_the_wrong_kind_is_refused(source: Path, tmp_path: Path) -> 
     with pytest.raises(weights.WeightsError, match="holds the online model"):
         weights.download_weights(tmp_path, ("offline",), urls={"offline": source.as_uri()})
     assert not (tmp_path / weights.MANIFEST).exists()
+
+
+def test_wrong_kind_is_named(source: Path, tmp_path: Path) -> None:
+    """Online weights given for the offline model: the error says which file it is."""
+    swapped = tmp_path / "scaled_offline.pth"
+    swapped.write_bytes(source.read_bytes())
+    with pytest.raises(weights.WeightsError, match=r"holds the online model.*scaled_offline\.pth"):
+        weights.load_model("offline", swapped)
+
+
+def test_data_parallel_prefix_is_stripped(source: Path, tmp_path: Path) -> None:
+    state = weights.read_state_dict(source)
+    wrapped = tmp_path / "scaled_online.pth"
+    torch.save({"model": {f"module.{k}": v for k, v in state.items()}}, wrapped)
+    model = weights.load_model("online", wrapped)
+    assert torch.equal(model.state_dict()["corr_mlp.fc2.bias"], state["corr_mlp.fc2.bias"])
+
+
+def test_layout_error_is_short(source: Path, tmp_path: Path) -> None:
+    """Keys under a foreign prefix: counts and the first few names, not all 376."""
+    state = weights.read_state_dict(source)
+    bad = tmp_path / "scaled_online.pth"
+    torch.save({f"net.{k}": v for k, v in state.items()}, bad)
+    with pytest.raises(weights.WeightsError) as err:
+        weights.load_model("online", bad)
+    message = str(err.value)
+    assert "188 missing (time_emb, fnet.conv1.weight" in message
+    assert "188 unexpected (net.time_emb" in message
+    assert len(message) < 1000, len(message)

@@ -17,7 +17,7 @@ from typing import Literal
 
 import torch
 
-from tracking.cotracker3.model import CoTracker3Base
+from tracking.cotracker3.model import INPUT_DIM, CoTracker3Base
 from tracking.cotracker3.offline import CoTracker3Offline
 from tracking.cotracker3.online import CoTracker3Online
 
@@ -30,6 +30,7 @@ URLS: dict[Kind, str] = {k: f"{BASE_URL}/{name}" for k, name in FILENAMES.items(
 MANIFEST = "cotracker3_weights.json"
 WINDOW_LEN: dict[Kind, int] = {"online": 16, "offline": 60}
 ENV_DIR = "STEREOTAP_WEIGHTS_DIR"
+DDP_PREFIX = "module."
 HOW_TO_GET = "run `stereotap weights download [--dir D]` or fetch it from {url}"
 
 
@@ -113,7 +114,11 @@ def build_model(kind: Kind) -> CoTracker3Base:
 
 
 def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
-    """Load a checkpoint's state_dict as float32 tensors, unwrapping a top-level ``model`` key."""
+    """Load a checkpoint's state_dict as float32 tensors.
+
+    Unwraps a top-level ``model`` key (as the reference loader does) and strips a ``module.``
+    prefix that every key carries (a model saved from inside DataParallel/DDP).
+    """
     path = Path(path)
     if not path.is_file():
         raise _missing(path, kind_of(path))
@@ -125,27 +130,79 @@ def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
         state = state["model"]
     if not isinstance(state, dict):
         raise WeightsError(f"{path}: expected a state_dict, found {type(state).__name__}")
+    others = [str(k) for k, v in state.items() if not isinstance(v, torch.Tensor)]
+    if others:
+        raise WeightsError(f"{path}: not a state_dict, {_listing('non-tensor entries', others)}")
+    if state and all(k.startswith(DDP_PREFIX) for k in state):
+        state = {k[len(DDP_PREFIX) :]: v for k, v in state.items()}
     return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
 
 
-def _kind_from_state(path: Path, state: dict[str, torch.Tensor]) -> Kind:
+def _listing(what: str, names: list[str], first: int = 5) -> str:
+    """'12 missing (a, b, c, d, e, ...)': a count and the first few names."""
+    more = ", ..." if len(names) > first else ""
+    return f"{len(names)} {what} ({', '.join(names[:first])}{more})"
+
+
+def _state_kind(state: dict[str, torch.Tensor]) -> Kind | None:
+    """The kind whose time_emb shape (1, window_len, 1110) the state holds, if either."""
     emb = state.get("time_emb")
-    rows = int(emb.shape[1]) if emb is not None and emb.ndim == 3 else -1
     for kind, length in WINDOW_LEN.items():
-        if rows == length:
+        if emb is not None and tuple(emb.shape) == (1, length, INPUT_DIM):
             return kind
-    raise WeightsError(f"{path}: not a CoTracker3 online/offline checkpoint (time_emb rows {rows})")
+    return None
+
+
+def _kind_from_state(path: Path, state: dict[str, torch.Tensor]) -> Kind:
+    kind = _state_kind(state)
+    if kind is not None:
+        return kind
+    emb = state.get("time_emb")
+    shape = tuple(emb.shape) if emb is not None else None
+    raise WeightsError(
+        f"{path}: not a CoTracker3 online/offline checkpoint (time_emb {shape}, expected "
+        f"(1, 16, {INPUT_DIM}) online or (1, 60, {INPUT_DIM}) offline)"
+    )
+
+
+def _load_strict(model: CoTracker3Base, state: dict[str, torch.Tensor], path: Path) -> None:
+    """load_state_dict(strict=True), refusing first with a short list of what does not fit."""
+    own = model.state_dict()
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    shapes = [
+        f"{k} {tuple(v.shape)} vs {tuple(own[k].shape)}"
+        for k, v in state.items()
+        if k in own and v.shape != own[k].shape
+    ]
+    problems = [
+        _listing(what, names)
+        for what, names in (
+            ("missing", missing),
+            ("unexpected", unexpected),
+            ("of another shape", shapes),
+        )
+        if names
+    ]
+    if problems:
+        raise WeightsError(
+            f"{path}: does not match the {type(model).__name__} layout: " + "; ".join(problems)
+        )
+    model.load_state_dict(state, strict=True)
 
 
 def load_weights(model: CoTracker3Base, path: Path) -> None:
     """Load a checkpoint into ``model`` strictly; errors name the file and what is wrong."""
     state = read_state_dict(path)
-    try:
-        model.load_state_dict(state, strict=True)
-    except RuntimeError as err:
+    expected: Kind = "online" if isinstance(model, CoTracker3Online) else "offline"
+    found = _state_kind(state)
+    if found is not None and found != expected:
         raise WeightsError(
-            f"{path}: does not match the {type(model).__name__} layout: {err}"
-        ) from err
+            f"{path}: holds the {found} model's weights (time_emb of {WINDOW_LEN[found]} "
+            f"frames); the {expected} model needs {FILENAMES[expected]} ({URLS[expected]}); "
+            "online and offline checkpoints swapped?"
+        )
+    _load_strict(model, state, path)
 
 
 def load_model(
@@ -176,11 +233,7 @@ def check_weights(path: Path) -> WeightsCheck:
         )
     state = read_state_dict(path)
     kind = _kind_from_state(path, state)
-    model = build_model(kind)
-    try:
-        model.load_state_dict(state, strict=True)
-    except RuntimeError as err:
-        raise WeightsError(f"{path}: strict load into the {kind} model failed: {err}") from err
+    _load_strict(build_model(kind), state, path)
     return WeightsCheck(path, kind, size, digest, record is not None)
 
 
