@@ -110,3 +110,13 @@ def test_layout_error_is_short(source: Path, tmp_path: Path) -> None:
     assert "188 missing (time_emb, fnet.conv1.weight" in message
     assert "188 unexpected (net.time_emb" in message
     assert len(message) < 1000, len(message)
+
+
+def test_home_relative_paths(source: Path, tmp_path: Path, monkeypatch) -> None:
+    """A configured '~/...' path is the one the 'auto' backend check found (it expands '~')."""
+    monkeypatch.setenv("HOME", str(tmp_path))
+    (tmp_path / "scaled_online.pth").write_bytes(source.read_bytes())
+    assert isinstance(weights.load_model("online", Path("~/scaled_online.pth")), CoTracker3Online)
+    assert weights.check_weights(Path("~/scaled_online.pth")).kind == "online"
+    results = weights.download_weights(Path("~/w"), ("online",), urls={"online": source.as_uri()})
+    assert results[0].path == tmp_path / "w" / "scaled_online.pth"

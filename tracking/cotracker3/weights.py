@@ -119,7 +119,7 @@ def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     Unwraps a top-level ``model`` key (as the reference loader does) and strips a ``module.``
     prefix that every key carries (a model saved from inside DataParallel/DDP).
     """
-    path = Path(path)
+    path = Path(path).expanduser()
     if not path.is_file():
         raise _missing(path, kind_of(path))
     try:
@@ -209,7 +209,7 @@ def load_model(
     kind: Kind, path: Path | None = None, device: str | torch.device = "cpu"
 ) -> CoTracker3Base:
     """Build a ``kind`` model and load its checkpoint (default location unless ``path``)."""
-    path = Path(path) if path is not None else default_path(kind)
+    path = Path(path).expanduser() if path is not None else default_path(kind)
     if not path.is_file():
         raise _missing(path, kind)
     model = build_model(kind)
@@ -219,7 +219,7 @@ def load_model(
 
 def check_weights(path: Path) -> WeightsCheck:
     """Verify one file: size + sha256 against the manifest beside it (if recorded), strict load."""
-    path = Path(path)
+    path = Path(path).expanduser()
     if not path.is_file():
         raise _missing(path, kind_of(path))
     size = path.stat().st_size
@@ -249,7 +249,7 @@ def download_weights(
     manifest (size, sha256) only once it loads strictly as the expected kind; a fresh download
     that does not is deleted. Later downloads must match the record.
     """
-    directory = Path(directory) if directory is not None else default_dir()
+    directory = Path(directory).expanduser() if directory is not None else default_dir()
     directory.mkdir(parents=True, exist_ok=True)
     urls = urls or URLS
     manifest = _read_manifest(directory)
