@@ -120,3 +120,11 @@ def test_home_relative_paths(source: Path, tmp_path: Path, monkeypatch) -> None:
     assert weights.check_weights(Path("~/scaled_online.pth")).kind == "online"
     results = weights.download_weights(Path("~/w"), ("online",), urls={"online": source.as_uri()})
     assert results[0].path == tmp_path / "w" / "scaled_online.pth"
+
+
+def test_check_refuses_a_file_named_for_the_other_kind(source: Path, tmp_path: Path) -> None:
+    """'weights check' must not call ok a scaled_offline.pth that the offline model refuses."""
+    swapped = tmp_path / "scaled_offline.pth"
+    swapped.write_bytes(source.read_bytes())
+    with pytest.raises(weights.WeightsError, match=r"named .*offline.*holds the online model"):
+        weights.check_weights(swapped)

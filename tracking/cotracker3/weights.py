@@ -233,6 +233,12 @@ def check_weights(path: Path) -> WeightsCheck:
         )
     state = read_state_dict(path)
     kind = _kind_from_state(path, state)
+    named = kind_of(path)
+    if named is not None and named != kind:
+        raise WeightsError(
+            f"{path}: named as the {named} checkpoint but holds the {kind} model's weights "
+            f"(time_emb of {WINDOW_LEN[kind]} frames); online and offline checkpoints swapped?"
+        )
     _load_strict(build_model(kind), state, path)
     return WeightsCheck(path, kind, size, digest, record is not None)
 
