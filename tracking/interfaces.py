@@ -51,7 +51,9 @@ class PointTracker(Protocol):
 
 @runtime_checkable
 class StereoMatcher(Protocol):
-    """Finds left-image points in the right image of a rectified pair."""
+    """Finds left-image points in the right image of a rectified pair. A matcher that must see
+    the whole pair, not a crop around the points, says so with a class attribute
+    `whole_frame = True` (read by `tracking.tracker3d.Tracker3D`)."""
 
     def match(self, left: np.ndarray, right: np.ndarray, points_xy: np.ndarray) -> StereoResult: ...
 

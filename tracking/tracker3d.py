@@ -3,7 +3,9 @@ rectified bands, triangulation, outlier rejection and the per-axis median -> Tra
 
 Coordinates: the temporal tracker works in raw (distorted) left pixels, so no full frame is ever
 remapped; each frame's points are rectified as points, and only the box of rows/columns around
-them is remapped (left and right, sharing one origin) for the stereo matcher.
+them is remapped (left and right, sharing one origin) for the stereo matcher; a matcher with a true
+`whole_frame` attribute (a learned model that reads the image as it was trained) gets the whole
+rectified pair instead.
 The position is the median query-ensemble position: the median initial 3D position plus the
 per-axis median of each inlier's displacement from its own initial 3D position, so that dropping
 or regaining a point does not shift the track by the spacing between points.
@@ -19,7 +21,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from protocol.records import StereoFrame, TrackSample
-from tracking.bands import BandRectifier, clip_box
+from tracking.bands import BandRectifier, Box, clip_box
 from tracking.geometry import StereoGeometry
 from tracking.interfaces import (
     PointTracker,
@@ -198,6 +200,8 @@ class Tracker3D:
                 (sel[:, 0] - d_hi).min() - m, sel[:, 1].min() - m,
                 sel[:, 0].max() + (d_hi - d_lo).max() + m, sel[:, 1].max() + m, (w, h),
             )  # fmt: skip
+            if getattr(self.matcher, "whole_frame", False):
+                box = Box(0, 0, w, h)
             left_band = self._bands.rectify(frame.left, "left", box)
             right_band = self._bands.rectify(frame.right, "right", box)
             t1 = time.perf_counter()

@@ -40,6 +40,7 @@ def test_stereo_video_is_left_then_right(offline_model) -> None:
     assert float(frame1.std()) < 1e-3  # ... and the flat right image is frame 1
     assert result.points_right_xy.shape == (1, 2) and result.score.shape == (1,)
     assert 0 <= result.points_right_xy[0, 0] <= w - 1  # back in the right image's pixels
+    assert CoTrackerStereoMatcher.whole_frame  # the 3D tracker gives it whole frames, not crops
 
 
 @pytest.mark.slow

@@ -108,6 +108,35 @@ def test_late_results_give_the_same_track_as_a_per_frame_tracker() -> None:
     assert min(waits) > max(s.latency_s["total_s"] for s in direct[1:5])
 
 
+@dataclass
+class ShapeSpy(EpipolarMatcher):
+    """The classical matcher, recording the image size each call is given."""
+
+    sizes: list[tuple[int, int]] = field(default_factory=list)
+
+    def match_in_range(self, left, right, points_xy, min_disparity_px, max_disparity_px):
+        self.sizes.append(left.shape[:2])
+        return super().match_in_range(left, right, points_xy, min_disparity_px, max_disparity_px)
+
+
+@dataclass
+class WholeFrameSpy(ShapeSpy):
+    whole_frame = True
+
+
+def test_a_matcher_that_asks_for_the_whole_frame_gets_it() -> None:
+    # A learned matcher reads the image resized to its input as it was trained; a crop around
+    # the points (385 x 148 px for the 3x3 template) reached it stretched 2.6x more vertically.
+    seq = sequence("xyz", 50.0, 0.2)
+    geometry = StereoGeometry(seq.world.calibration)
+    w, h = geometry.image_size
+    for spy, whole in ((ShapeSpy(), False), (WholeFrameSpy(), True)):
+        samples = _track(seq, Tracker3D(geometry, LKTracker(), spy))
+        assert len(samples) == len(seq.frames) and spy.sizes
+        assert all((size == (h, w)) == whole for size in spy.sizes), spy.sizes[:2]
+        assert np.all(np.isfinite(samples[-1].position_mm))
+
+
 def test_smoothing_holds_back_what_it_reports() -> None:
     seq = sequence("xyz", 50.0, 0.6)
     tracker = _classical(seq, smoothing_half_window=2)

@@ -179,8 +179,12 @@ class CoTrackerStereoMatcher:
 
     The points are queries at frame 0 (the left image); their position in frame 1 is the
     match. As in the reference predictor a 6x6 support grid is tracked alongside. ``score``
-    is the visibility probability in the right image, ``valid`` = score > 0.9.
+    is the visibility probability in the right image, ``valid`` = score > 0.9. The model reads
+    whole frames resized to its input, as it was trained (and as the paper used it), so the 3D
+    tracker gives it the whole rectified pair rather than a crop around the points.
     """
+
+    whole_frame = True
 
     def __init__(self, model: CoTracker3Offline, amp_dtype: torch.dtype | None = None) -> None:
         self.predictor = OfflinePredictor(model, amp_dtype)
