@@ -3,12 +3,20 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
 
 from drivers.sync import ClockMap, LineSplitter, SyncBox, SyncBoxError, encode, parse_line
 from mocks.sync import MockSyncBox
+
+
+def wait_until(condition: Callable[[], bool], timeout_s: float) -> None:
+    """Poll `condition` until it holds or `timeout_s` passes (the caller asserts after)."""
+    deadline = time.monotonic() + timeout_s
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.02)
 
 
 def test_framing_round_trip_and_rejections():
@@ -99,16 +107,12 @@ def test_disconnect_then_replug_recovers(box):
     dev = SyncBox(str(box.link_path), sync_rounds=2)
     try:
         box.disconnect()
-        deadline = time.monotonic() + 3
-        while dev.connected and time.monotonic() < deadline:
-            time.sleep(0.02)
+        wait_until(lambda: not dev.connected, 3.0)
         assert not dev.connected and dev.stats.disconnects == 1
         with pytest.raises(SyncBoxError, match="not connected"):
             dev.request("PING")
         box.replug()
-        deadline = time.monotonic() + 5
-        while not (dev.connected and dev.stats.reconnects == 1) and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: dev.connected and dev.stats.reconnects == 1, 5.0)
         time.sleep(0.2)  # handshake
         assert dev.request("PING").kind == "PONG"
         assert len(dev.stats.gaps) == 1
@@ -200,14 +204,10 @@ def test_clock_refitted_from_scratch_after_replug(box):
     dev = SyncBox(str(box.link_path), sync_rounds=10)
     try:
         box.disconnect()
-        deadline = time.monotonic() + 3
-        while dev.connected and time.monotonic() < deadline:
-            time.sleep(0.02)
+        wait_until(lambda: not dev.connected, 3.0)
         box.clock_offset_us = 1_000_000  # rebooted
         box.replug()
-        deadline = time.monotonic() + 5
-        while not (dev.connected and dev.stats.reconnects == 1) and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: dev.connected and dev.stats.reconnects == 1, 5.0)
         time.sleep(0.3)  # handshake
         now = time.monotonic()
         assert dev.clock.to_host(box.box_us(now)) == pytest.approx(now, abs=0.002)
