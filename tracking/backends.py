@@ -41,6 +41,16 @@ def _cotracker(factory: str, options: dict[str, Any]) -> Any:
         raise BackendUnavailableError(f"the cotracker3 backend cannot be built: {err}") from err
 
 
+def _auto_fallback(err: BackendUnavailableError, what: str) -> None:
+    """Let "auto" go classical where CoTracker3 is absent (no weights file, no torch); a
+    checkpoint that is there but unusable (damaged, the other model's) is raised, not hidden."""
+    if err.__cause__ is not None and not isinstance(
+        err.__cause__, (FileNotFoundError, ImportError)
+    ):
+        raise err
+    log.info("auto backend: using classical %s (%s)", what, err)
+
+
 def check_backend(name: str) -> str:
     """`name` if it is a known backend (a clear error before anything is built otherwise)."""
     if name not in BACKENDS:
@@ -58,7 +68,7 @@ def make_point_tracker(name: str = "classical", **options: Any) -> PointTracker:
     try:
         return _cotracker("make_point_tracker", options)
     except BackendUnavailableError as err:
-        log.info("auto backend: using classical point tracker (%s)", err)
+        _auto_fallback(err, "point tracker")
         return LKTracker()
 
 
@@ -72,7 +82,7 @@ def make_stereo_matcher(name: str = "classical", **options: Any) -> StereoMatche
     try:
         return _cotracker("make_stereo_matcher", options)
     except BackendUnavailableError as err:
-        log.info("auto backend: using classical stereo matcher (%s)", err)
+        _auto_fallback(err, "stereo matcher")
         return EpipolarMatcher()
 
 

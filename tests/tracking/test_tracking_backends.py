@@ -6,7 +6,12 @@ from pathlib import Path
 
 import pytest
 
-from tracking.backends import build_backends
+from tracking.backends import (
+    BackendUnavailableError,
+    build_backends,
+    make_point_tracker,
+    make_stereo_matcher,
+)
 from tracking.classical import EpipolarMatcher, LKTracker
 
 FIXTURES = Path(__file__).resolve().parents[2] / ".." / "shared" / "fixtures" / "cotracker3"
@@ -21,6 +26,19 @@ def test_auto_without_both_checkpoints_is_classical_and_says_why(tmp_path: Path)
     assert build_backends("classical").reason == "classical: as configured"
     with pytest.raises(ValueError, match="unknown tracking backend"):
         build_backends("fast")
+
+
+def test_auto_goes_classical_without_a_checkpoint_but_not_past_a_damaged_one(
+    tmp_path: Path,
+) -> None:
+    # a damaged checkpoint used to be hidden behind the classical backend with an info log
+    pytest.importorskip("torch")
+    missing = tmp_path / "scaled_online.pth"
+    assert isinstance(make_point_tracker("auto", weights=missing, device="cpu"), LKTracker)
+    damaged = tmp_path / "scaled_offline.pth"
+    damaged.write_bytes(b"<html>not a checkpoint</html>")
+    with pytest.raises(BackendUnavailableError, match=r"scaled_offline\.pth"):
+        make_stereo_matcher("auto", weights=damaged, device="cpu")
 
 
 @pytest.mark.skipif(
