@@ -164,8 +164,8 @@ class CoTrackerOnlineTracker:
     def _results(self, end: int) -> list[TrackResult]:
         """Report frames [_emitted, end) from the latest prediction."""
         assert self._last is not None
-        tracks = self._last.tracks[0].double().cpu().numpy()
-        score = (self._last.vis[0] * self._last.conf[0]).double().cpu().numpy()
+        tracks = self._last.tracks[0].cpu().double().numpy()
+        score = (self._last.vis[0] * self._last.conf[0]).cpu().double().numpy()
         out = [
             TrackResult(f, tracks[f].copy(), score[f] > ONLINE_VIS_THRESHOLD, score[f].copy())
             for f in range(self._emitted, end)
@@ -196,8 +196,8 @@ class CoTrackerStereoMatcher:
         video = torch.stack([frame_to_tensor(left), frame_to_tensor(right)])[None]
         queries = torch.from_numpy(np.concatenate([np.zeros((len(pts), 1)), pts], axis=1))
         pred = self.predictor(video, queries[None].float())
-        right_xy = pred.tracks[0, 1].double().cpu().numpy()
-        score = pred.vis[0, 1].double().cpu().numpy()
+        right_xy = pred.tracks[0, 1].cpu().double().numpy()
+        score = pred.vis[0, 1].cpu().double().numpy()
         return StereoResult(right_xy, score, pred.visible[0, 1].cpu().numpy())
 
 
