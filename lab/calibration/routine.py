@@ -344,6 +344,12 @@ def run_camera_to_robot(
     _check_targets(poses, speed_mm_s, safety)
     setup = setup_key(geometry, board)
     done = read_journal(journal, pose_set, setup) if journal is not None and resume else {}
+    _check_resumed_orientation(done, start)
+    failed = [i for i, obs in done.items() if obs.centre_cam_mm is None]
+    for i in failed:  # a board not found is looked for again
+        del done[i]
+    if failed:
+        log.info("resuming: %d poses without the board are visited again", len(failed))
     if journal is not None:  # started afresh, or rewritten without a torn last line
         Path(journal).parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(journal, "".join(_journal_line(done[i], setup) for i in sorted(done)))
@@ -367,6 +373,24 @@ def run_camera_to_robot(
             progress(i + 1, len(poses), reason or "ok")
     robot.move_to(start, speed_mm_s)
     return fit_observations(observations, pose_set.held_out)
+
+
+RESUME_TURN_DEG = 0.5  # a resumed journal's poses must share the flange orientation to this
+
+
+def _check_resumed_orientation(done: dict[int, PoseObservation], start: Pose) -> None:
+    """Refuse journal poses commanded at another flange orientation than the robot's now: the
+    fit absorbs the flange-to-board offset only for one orientation."""
+    q_now = np.asarray(start.quat_wxyz)
+    for i, obs in done.items():
+        cos_half = min(abs(float(np.dot(obs.commanded.quat_wxyz, q_now))), 1.0)
+        turn_deg = float(np.degrees(2.0 * np.arccos(cos_half)))
+        if turn_deg > RESUME_TURN_DEG:
+            raise ConfigError(
+                f"pose {i} of the journal was observed with the flange turned {turn_deg:.1f} deg "
+                f"from its orientation now; turn it back, or remove the journal or choose "
+                f"another --out"
+            )
 
 
 def _pose_list(pose: Pose | None) -> list[float] | None:

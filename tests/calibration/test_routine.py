@@ -199,3 +199,40 @@ def test_resuming_with_another_stereo_calibration_or_board_is_refused(tmp_path: 
             )  # fmt: skip
         assert robot.moves == []
     assert len(journal.read_text().splitlines()) == 3  # the journal is kept as it was
+
+
+def test_resume_looks_again_for_a_missed_board_and_refuses_a_turned_flange(tmp_path: Path) -> None:
+    pose_set = make_pose_set(
+        PoseSetSpec(centre_mm=(400, 0, 300), size_mm=(16, 10, 16), counts=(3, 2, 3))
+    )
+    robot = BoardRobot()
+    camera = BoardCamera(robot, hide_at={2})  # the second pose: board not found
+    journal = tmp_path / "observations.jsonl"
+
+    def interrupt_at_4(i: int, n: int, label: str) -> None:
+        if i == 4:
+            raise KeyboardInterrupt
+
+    geometry = StereoGeometry(camera.cal)
+    options = {"board": BOARD, "safety": SafetyLimits(), "sleep": lambda s: None}
+    with pytest.raises(KeyboardInterrupt):
+        run_camera_to_robot(
+            robot, camera, geometry, pose_set, 0.0, interrupt_at_4, journal=journal, **options
+        )
+    assert '"centre_cam_mm": null' in journal.read_text().splitlines()[1]
+    turned = robot.pose
+    half = np.radians(1.0)  # a 2 degree turn about z
+    robot.pose = Pose.from_position(robot.pose.position, (np.cos(half), 0.0, 0.0, np.sin(half)))
+    robot.moves.clear()
+    with pytest.raises(ConfigError, match=r"flange turned 2\.0 deg"):
+        run_camera_to_robot(
+            robot, camera, geometry, pose_set, 0.0, None, journal=journal, resume=True, **options
+        )
+    assert robot.moves == []
+    robot.pose, camera.hide_at = turned, set()
+    result = run_camera_to_robot(
+        robot, camera, geometry, pose_set, 0.0, None, journal=journal, resume=True, **options
+    )
+    assert np.allclose(robot.moves[0].position_mm, pose_set.positions_mm[1])  # looked for again
+    assert len(robot.moves) == len(pose_set) - 3 + 1  # and the poses after 4, then the start
+    assert all(o.centre_cam_mm is not None for o in result.observations)
