@@ -168,6 +168,8 @@ def stereo_match(
     """Find left-image points in the right image of a rectified pair."""
     if method != "sgm" and not segments:
         _fail(ValueError("--method applies with --segments only"))
+    if segments and max_disparity is None:
+        _fail(ValueError("--segments needs --max-disparity (the largest disparity searched, px)"))
     if (aggregate or segments or max_disparity is not None) and backend != "classical":
         _fail(
             ValueError(

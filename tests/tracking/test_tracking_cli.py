@@ -171,6 +171,9 @@ def test_bad_input_exits_non_zero_with_one_line(tmp_path: Path) -> None:
     assert "unknown tracking backend" in _one_line_error(
         _invoke("stereo-match", a, a, "--points", str(good), "--out", out, "--backend", "nope")
     )
+    assert "--segments needs --max-disparity" in _one_line_error(
+        _invoke("stereo-match", a, a, "--points", str(good), "--out", out, "--segments")
+    )
     frames = tmp_path / "frames"
     frames.mkdir()
     cv2.imwrite(str(frames / "0.png"), img)
