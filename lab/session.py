@@ -45,19 +45,20 @@ def calibrate_rig(
     progress: Progress | None = None,
     resume: bool = False,
 ) -> CameraToRobot:
-    """The 125-pose camera-to-robot routine around the rig's home; saves to `out_dir`, where
-    `observations.jsonl` keeps every pose as it is observed (`resume` goes on from it)."""
+    """The 125-pose camera-to-robot routine around the rig's home; saves the fit and the stereo
+    calibration it was made with (stereo.yaml) to `out_dir`, where `observations.jsonl` keeps
+    every pose as it is observed (`resume` goes on from it)."""
     spec = poses or PoseSetSpec(centre_mm=tuple(float(v) for v in rig.home.position_mm))  # type: ignore[arg-type]
     board = _board(rig)
     rig.mount.mount("checkerboard")
     rig.robot.move_to(rig.home, speed_mm_s)
-    rig.stereo.save(Path(out_dir) / "stereo.yaml")
     result = run_camera_to_robot(
         rig.robot, rig.camera, rig.geometry, make_pose_set(spec), settle_s, progress,
         board=board, speed_mm_s=speed_mm_s, safety=rig.config.safety,
         journal=Path(out_dir) / JOURNAL, resume=resume,
     )  # fmt: skip
     result.save(Path(out_dir))
+    rig.stereo.save(Path(out_dir) / "stereo.yaml")  # the stereo calibration of this fit
     return result.affine
 
 

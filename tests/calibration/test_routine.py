@@ -11,12 +11,14 @@ import pytest
 from calibration.synthetic import Renderer, make_calibration
 from lab.calibration.board import Board
 from lab.calibration.routine import run_camera_to_robot
-from protocol.calibration import CameraToRobot
+from lab.rig import Rig
+from lab.session import calibrate_rig
+from protocol.calibration import CameraToRobot, StereoCalibration
 from protocol.errors import ConfigError
 from protocol.pose import Pose, rotvec_to_matrix
 from protocol.poses import PoseSetSpec, make_pose_set
 from protocol.records import FrameMeta, RobotSample, StereoFrame
-from protocol.rig import SafetyLimits
+from protocol.rig import RigConfig, SafetyLimits
 from tracking.geometry import StereoGeometry
 
 BOARD = Board(7, 4, 3.0)
@@ -236,3 +238,30 @@ def test_resume_looks_again_for_a_missed_board_and_refuses_a_turned_flange(tmp_p
     assert np.allclose(robot.moves[0].position_mm, pose_set.positions_mm[1])  # looked for again
     assert len(robot.moves) == len(pose_set) - 3 + 1  # and the poses after 4, then the start
     assert all(o.centre_cam_mm is not None for o in result.observations)
+
+
+class _Mounted:
+    def mount(self, phantom: str) -> None:
+        """The board is always on."""
+
+
+def test_a_refused_resume_keeps_the_stereo_calibration_the_fit_was_made_with(
+    tmp_path: Path,
+) -> None:
+    # `calibrate` keeps beside camera_to_robot.json the stereo calibration it was fitted with;
+    # a resume refused for another stereo calibration wrote the new one there all the same
+    robot = BoardRobot()
+    camera = BoardCamera(robot, hide_at=set())
+    config = RigConfig(board={"cols": BOARD.cols, "rows": BOARD.rows, "square_mm": 3.0})
+    spec = PoseSetSpec(centre_mm=(400, 0, 300), size_mm=(16, 10, 16), counts=(3, 2, 3))
+
+    def rig_with(stereo: StereoCalibration) -> Rig:
+        home = Pose.from_position(np.array([400.0, 0.0, 300.0]))
+        return Rig(config, robot, camera, stereo, _Mounted(), home, "mock")  # type: ignore[arg-type]
+
+    calibrate_rig(rig_with(camera.cal), tmp_path, spec, settle_s=0.0)
+    kept = (tmp_path / "stereo.yaml").read_text()
+    recalibrated = make_calibration(size=(640, 360), focal_px=600.0, baseline_mm=5.5)
+    with pytest.raises(ConfigError, match="another stereo calibration or board"):
+        calibrate_rig(rig_with(recalibrated), tmp_path, spec, settle_s=0.0, resume=True)
+    assert (tmp_path / "stereo.yaml").read_text() == kept
