@@ -70,8 +70,10 @@ def test_failed_first_download_is_not_recorded(source: Path, tmp_path: Path) -> 
     bad = tmp_path / "bad.pth"
     bad.write_bytes(b"<html>503 Service Unavailable</html>")
     target = tmp_path / "weights"
-    with pytest.raises(weights.WeightsError, match="cannot be read"):
+    with pytest.raises(weights.WeightsError, match="cannot be read") as refused:
         weights.download_weights(target, ("online",), urls={"online": bad.as_uri()})
+    # one short line: torch's own text ran to a page and advised weights_only=False
+    assert len(str(refused.value)) < 300 and "weights_only" not in str(refused.value)
     assert not (target / "scaled_online.pth").exists()
     results = weights.download_weights(target, ("online",), urls={"online": source.as_uri()})
     assert [(r.kind, r.recorded) for r in results] == [("online", True)]

@@ -125,7 +125,11 @@ def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many kinds on corrupt files
-        raise WeightsError(f"{path}: cannot be read as a torch checkpoint ({err})") from err
+        log.debug("%s: torch.load failed: %s", path, err)  # torch's text can run to a page
+        raise WeightsError(
+            f"{path}: cannot be read as a torch checkpoint ({type(err).__name__}; a partial "
+            "download or a page saved in its place?)"
+        ) from err
     if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
         state = state["model"]
     if not isinstance(state, dict):
