@@ -86,7 +86,7 @@ def test_stereo_match_cli_segments_mode(tmp_path: Path) -> None:
         rows = list(csv.DictReader(fh))
     assert [abs(float(r["x"]) - float(r["x_right"]) - 17.0) < 0.3 for r in rows] == [True] * 2
     res = CliRunner().invoke(app, [*args, "--segments"])
-    assert res.exit_code == 2 and "finite max_disparity_px" in res.output
+    assert res.exit_code == 2 and "--segments needs --max-disparity" in res.output
     res = CliRunner().invoke(app, [*args, "--segments", "--max-disparity", "40", "--method", "x"])
     assert res.exit_code == 2 and "method must be one of" in res.output
     res = CliRunner().invoke(app, [*args, "--method", "filter"])
