@@ -226,8 +226,9 @@ class URRobot:
             raise RobotNotReady("; ".join(problems))
 
     def move_to(self, pose: Pose, speed_mm_s: float, accel_mm_s2: float | None = None) -> None:
-        """Move in a straight line to `pose` and block until it is reached (moveL)."""
-        _, ctl = self._require()
+        """Move in a straight line to `pose` and block until it is reached (moveL) and the
+        feedback shows it (a sample taken after moveL returned)."""
+        rcv, ctl = self._require()
         accel = accel_mm_s2 if accel_mm_s2 is not None else self.limits.max_accel_mm_s2
         self.guard.check_move(self.current_pose().pose, pose, speed_mm_s)
         if not 0 < accel <= self.limits.max_accel_mm_s2:
@@ -240,6 +241,14 @@ class URRobot:
         if not reached:
             reason = "; ".join(self._problems()) or "the controller did not complete moveL"
             raise RobotError(f"moveL to {pose.position_mm} failed: {reason}")
+        self._await_fresh_sample(rcv, float(rcv.getTimestamp()))
+
+    def _await_fresh_sample(self, rcv: Any, t_robot_s: float) -> None:
+        """Wait (up to the feedback timeout) for a receive sample newer than `t_robot_s`: the
+        one in hand may predate the end of the motion."""
+        deadline = time.monotonic() + self.config.feedback_timeout_s
+        while float(rcv.getTimestamp()) <= t_robot_s and time.monotonic() < deadline:
+            time.sleep(0.25 / self.rate_hz)
 
     def stop(self) -> None:
         """Bring the arm to rest (servoStop while streaming, else stopL); no-op when faulted.
