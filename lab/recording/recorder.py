@@ -78,6 +78,36 @@ class _RawWriter:
         self._file.close()
 
 
+class _GrowthWatch:
+    """Notices an encoded segment that stops growing while frames go in (a full disk), where
+    OpenCV's VideoWriter only logs the failed writes. HuffYUV spends at least one bit per
+    sample, so once frames worth STALL_BYTES at that rate went in without the file growing,
+    the muxer's buffer (32 KB) cannot be what holds them back."""
+
+    STALL_BYTES = 1 << 20
+
+    def __init__(self, eye: _EyeWriter) -> None:
+        self.eye = eye
+        self.path: Path | None = None
+        self.size = -1
+        self.pending = 0  # least bytes the frames since the last growth must have added
+
+    def wrote(self, image: np.ndarray) -> None:
+        """Count one encoded frame; raise OSError if the segment has stopped growing."""
+        path = self.eye.open_path
+        if self.eye.codec == "raw" or path is None:
+            return  # raw writes raise by themselves
+        if path != self.path:  # a new segment
+            self.path, self.size, self.pending = path, -1, 0
+        self.pending += image.size // 8
+        if self.pending < self.STALL_BYTES:
+            return
+        size = path.stat().st_size
+        if size <= self.size:
+            raise OSError(f"{path}: stopped growing while frames went in (disk full?)")
+        self.size, self.pending = size, 0
+
+
 class _EyeWriter:
     """One eye's encoder thread: segments of lossless video, opened as frames arrive."""
 
@@ -96,6 +126,7 @@ class _EyeWriter:
     def _run(self) -> None:
         writer: cv2.VideoWriter | _RawWriter | None = None
         current, in_segment, stopped = -1, 0, False
+        growth = _GrowthWatch(self)
         try:
             while (item := self.queue.get()) is not _STOP:
                 segment, image = item
@@ -108,6 +139,7 @@ class _EyeWriter:
                 writer.write(image)
                 in_segment += 1
                 self.written += 1
+                growth.wrote(image)
             stopped = True
             if writer is not None:
                 done, writer = writer, None

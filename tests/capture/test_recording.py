@@ -192,18 +192,27 @@ FILLER = textwrap.dedent(
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # past the limit a write fails with EFBIG
     resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[3]), resource.RLIM_INFINITY))
     rng = np.random.default_rng(0)
-    with Recorder(sys.argv[1], fps=30, codec=sys.argv[2], segment_frames=20) as rec:
+    segment, h, w = (int(v) for v in sys.argv[5:8])
+    with Recorder(sys.argv[1], fps=30, codec=sys.argv[2], segment_frames=segment) as rec:
         for k in range(int(sys.argv[4])):
-            img = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+            img = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
             rec.write_frame(StereoFrame(img, img.copy(), FrameMeta(k, k / 30, k / 30)))
     """
 )
 
 
-def fill_disk(run: Path, codec: str, max_file_bytes: int, frames: int) -> None:
+def fill_disk(
+    run: Path,
+    codec: str,
+    max_file_bytes: int,
+    frames: int,
+    segment_frames: int = 20,
+    size: tuple[int, int] = (120, 160),
+) -> None:
     """Record in a child whose files may not grow past `max_file_bytes` (a disk filling up)."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    args = [sys.executable, "-c", FILLER, str(run), codec, str(max_file_bytes), str(frames)]
+    numbers = (max_file_bytes, frames, segment_frames, *size)
+    args = [sys.executable, "-c", FILLER, str(run), codec, *map(str, numbers)]
     subprocess.run(args, env=env, cwd=REPO, capture_output=True, timeout=60)
 
 
@@ -221,6 +230,17 @@ def test_video_writer_failing_mid_segment_aborts_the_run(tmp_path, frames):
     assert 1 <= len(got) < 20
     for f in got:
         assert np.array_equal(f.left, rng.integers(0, 256, (120, 160, 3), dtype=np.uint8))
+
+
+def test_a_video_segment_that_stops_growing_aborts_the_run_before_it_closes(tmp_path):
+    # A full disk under the encoder was found only when its segment closed, up to 300 frames
+    # (10 s) later, while the run went on recording.
+    run = tmp_path / "run"
+    fill_disk(run, "HFYU", 5_000_000, 120, segment_frames=300, size=(540, 960))
+    reader = RunReader(run)
+    assert reader.status == "aborted"
+    assert "stopped growing while frames went in" in reader.manifest.reason
+    assert len(reader.frame_index()) < 40
 
 
 def test_disk_full_on_a_record_file_still_closes_the_run_aborted(tmp_path):
