@@ -144,7 +144,8 @@ def test_writer_killed_with_sigkill_leaves_readable_incomplete_run(tmp_path, cod
     if codec == "HFYU":
         assert len(frames) >= 40  # at most the unflushed tail of the last segment is lost
     else:
-        assert len(frames) >= len(logged) - 16  # at most the queued frames are lost
+        # at most the queued frames (16) and the one the writer holds are lost
+        assert len(frames) >= len(logged) - 17
     assert all(f.left[0, 0, 0] == f.meta.seq % 256 for f in frames)
     assert len(reader.robot()) >= 8 * 60
 
