@@ -325,6 +325,8 @@ class URRobot:
                 # under the lock: once stop() has set the flag, no servoL can follow its stop
                 if self._stop_requested.is_set():
                     raise _AbortError(STOP_REASON, requested=True)
+                if not ctl.isConnected():  # no servoL into a connection being torn down
+                    raise _AbortError("lost the RTDE control connection", link_lost=True)
                 self._servoing = True
                 sent = ctl.servoL(target, 0.5, 0.5, dt, self.servo_lookahead_s, self.servo_gain)
             if not sent:
