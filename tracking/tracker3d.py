@@ -196,12 +196,13 @@ class Tracker3D:
             sel = left_rect[ok]
             d_lo, d_hi = (r[ok] for r in self._search_ranges(n))
             m = self.patch_margin_px
-            box = clip_box(
-                (sel[:, 0] - d_hi).min() - m, sel[:, 1].min() - m,
-                sel[:, 0].max() + (d_hi - d_lo).max() + m, sel[:, 1].max() + m, (w, h),
-            )  # fmt: skip
             if getattr(self.matcher, "whole_frame", False):
                 box = Box(0, 0, w, h)
+            else:
+                box = clip_box(
+                    (sel[:, 0] - d_hi).min() - m, sel[:, 1].min() - m,
+                    sel[:, 0].max() + (d_hi - d_lo).max() + m, sel[:, 1].max() + m, (w, h),
+                )  # fmt: skip
             left_band = self._bands.rectify(frame.left, "left", box)
             right_band = self._bands.rectify(frame.right, "right", box)
             t1 = time.perf_counter()

@@ -241,11 +241,12 @@ class URRobot:
         if not reached:
             reason = "; ".join(self._problems()) or "the controller did not complete moveL"
             raise RobotError(f"moveL to {pose.position_mm} failed: {reason}")
-        self._await_fresh_sample(rcv, float(rcv.getTimestamp()))
+        self._await_fresh_sample(rcv)
 
-    def _await_fresh_sample(self, rcv: Any, t_robot_s: float) -> None:
-        """Wait (up to the feedback timeout) for a receive sample newer than `t_robot_s`: the
-        one in hand may predate the end of the motion."""
+    def _await_fresh_sample(self, rcv: Any) -> None:
+        """Wait (up to the feedback timeout) for a receive sample newer than the one in hand,
+        which may predate the end of the motion."""
+        t_robot_s = float(rcv.getTimestamp())
         deadline = time.monotonic() + self.config.feedback_timeout_s
         while float(rcv.getTimestamp()) <= t_robot_s and time.monotonic() < deadline:
             time.sleep(0.25 / self.rate_hz)
