@@ -11,6 +11,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
 
 from protocol.errors import ConfigError
+from protocol.io import load_model
 
 RigKind = Literal["mock", "abb", "ur", "ur-mock"]
 FACTORY_PASSWORD = "robotics"  # ABB's documented default for "Default User"
@@ -195,3 +196,41 @@ class RigConfig(StrictModel):
         if not self.safety.contains(np.asarray(self.home_mm)):
             raise ValueError("home_mm lies outside safety.workspace_min_mm..workspace_max_mm")
         return self
+
+    def with_paths_from(self, base_dir: Path) -> RigConfig:
+        """A copy whose relative file paths (calibrations, weights, password file) are taken from
+        `base_dir`, the rig file's folder, so a rig file works from any current folder."""
+
+        def resolve(path: Path | None) -> Path | None:
+            if path is None:
+                return None
+            path = path.expanduser()
+            return path if path.is_absolute() else base_dir / path
+
+        credentials = self.robot.credentials
+        robot = self.robot.model_copy(
+            update={
+                "credentials": credentials.model_copy(
+                    update={"password_file": resolve(credentials.password_file)}
+                )
+            }
+        )
+        tracking = self.tracking.model_copy(
+            update={
+                "online_weights": resolve(self.tracking.online_weights),
+                "offline_weights": resolve(self.tracking.offline_weights),
+            }
+        )
+        return self.model_copy(
+            update={
+                "robot": robot,
+                "tracking": tracking,
+                "stereo_calibration": resolve(self.stereo_calibration),
+                "camera_to_robot": resolve(self.camera_to_robot),
+            }
+        )
+
+
+def load_rig(path: str | os.PathLike[str]) -> RigConfig:
+    """Read a rig file; its relative file paths are taken from the rig file's folder."""
+    return load_model(RigConfig, path).with_paths_from(Path(path).absolute().parent)

@@ -18,7 +18,7 @@ from lab.rig import open_rig
 from lab.session import JOURNAL, calibrate_rig, calibrate_stereo_rig, evaluate_session
 from protocol.io import load_model
 from protocol.plan import ExperimentPlan
-from protocol.rig import RigConfig
+from protocol.rig import load_rig
 from tracking.backends import check_backend
 
 
@@ -39,7 +39,7 @@ def calibrate(
     ] = False,
 ) -> None:
     """Run the 125-pose camera-to-robot calibration (checkerboard on the flange)."""
-    config = load_model(RigConfig, rig_path)
+    config = load_rig(rig_path)
     writable_dir(out)
     journal = out / JOURNAL
     if not resume and journal.is_file() and journal.stat().st_size > 0:
@@ -63,7 +63,7 @@ def calibrate_stereo_robot(
     views: Annotated[int, typer.Option("--views", min=4, help="board views to capture")] = 16,
 ) -> None:
     """Stereo calibration with the robot tilting the flange checkerboard in front of the scope."""
-    config = load_model(RigConfig, rig_path)
+    config = load_rig(rig_path)
     writable_file(out)
     with open_rig(config, _confirm) as rig, progress_bars() as bars:
         result = calibrate_stereo_rig(rig, out, views, progress=bars("stereo views"))
@@ -81,7 +81,7 @@ def run(
     ] = None,
 ) -> None:
     """Execute the experiment plan on the rig, then evaluate it against the robot's ground truth."""
-    config = load_model(RigConfig, rig_path)
+    config = load_rig(rig_path)
     plan = load_model(ExperimentPlan, plan_path)
     backend = check_backend(backend or config.tracking.backend)
     fresh_runs_dir(out)
