@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from lab.cli.paths import writable_dir
+from lab.cli.paths import creatable_dir, writable_dir
 from lab.evaluation.batch import load_and_evaluate
 from lab.evaluation.results import write_results_csv
 from lab.report.markdown import write_report
@@ -50,7 +50,7 @@ def evaluate(
     """Measure tracked against robot paths; write results.csv, report.md and figures."""
     if latency_s is not None and not (math.isfinite(latency_s) and abs(latency_s) <= 5.0):
         raise ConfigError(f"--latency-s {latency_s}: must be a finite number of seconds, |s| <= 5")
-    writable_dir(out)
+    creatable_dir(out)  # created only once there are results to write
     cal_path = calibration or _find_calibration(dirs)
     cam_to_robot = CameraToRobot.load(cal_path)
     results, skipped = load_and_evaluate(dirs, cam_to_robot, latency_s, include_incomplete)
@@ -58,7 +58,7 @@ def evaluate(
         print(f"warning: skipped {s}")
     if not results:
         raise ConfigError("no run could be evaluated (see the skipped runs above)")
-    write_results_csv(results, out / "results.csv")
+    write_results_csv(results, writable_dir(out) / "results.csv")
     report = write_report(results, out, [cam_to_robot], skipped)
     applied = {r.metrics.video_latency_s for r in results}
     how = "estimated" if latency_s is None else "given"

@@ -21,6 +21,20 @@ def writable_dir(path: Path) -> Path:
     return path
 
 
+def creatable_dir(path: Path) -> Path:
+    """Check that `path` is, or could be made, a writable folder, without creating anything."""
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{path}: exists and is not a folder")
+    existing = path.absolute()
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ConfigError(f"{path}: cannot create the output folder ({existing} is not a folder)")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ConfigError(f"{path}: cannot create the output folder ({existing} is not writable)")
+    return path
+
+
 def writable_file(path: Path) -> Path:
     """Check that `path` can be written (its folder created if needed); nothing is written yet."""
     if path.is_dir():
