@@ -138,6 +138,20 @@ def test_plan_expands_to_the_papers_protocol() -> None:
     protocol = [r for r in runs if r.group == "protocol"]
     density = [r for r in runs if r.group == "density"]
     assert len(protocol) == 2 * 3 * 8 * 3
+    # the paper: 30 s runs in a 30 mm cube, 10..80 mm/s in steps of 10, three per velocity, the
+    # stages Z, XY, XYZ, on a 3x3 query grid on a 100 px template
+    cells: dict[tuple[str, str, float], int] = {}
+    for r in protocol:
+        key = (r.phantom, r.trajectory.stage, r.trajectory.speed_mm_s)
+        cells[key] = cells.get(key, 0) + 1
+    assert sorted({stage for _, stage, _ in cells}) == ["xy", "xyz", "z"]
+    assert sorted({v for _, _, v in cells}) == [10.0 * k for k in range(1, 9)]
+    assert {p for p, _, _ in cells} == {"tissue", "print3d"}
+    assert set(cells.values()) == {3}
+    assert all(r.trajectory.duration_s == 30.0 for r in runs)
+    assert all(r.trajectory.box_mm == (30.0, 30.0, 30.0) for r in runs)
+    assert all(r.trajectory.centre_mm == (400.0, 0.0, 300.0) for r in runs)
+    assert all(r.grid_size == 3 and r.template_px == 100 for r in protocol)
     assert [r.grid_size for r in density] == list(range(1, 11)) * 3  # three sweep runs
     assert len({r.trajectory.seed for r in density}) == 3
     assert all(r.trajectory.speed_mm_s == 50 for r in density)
