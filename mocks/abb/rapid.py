@@ -32,6 +32,9 @@ log = logging.getLogger(__name__)
 MODULE = "StereotapLab"
 CMD_MOVEL, CMD_MOVEABSJ, CMD_EGM_POSE, CMD_EGM_JOINT = 1, 2, 3, 4
 STOP_EGM = ("Local", "DRV_1", "stop_egm")
+# EGMRunPose/EGMRunJoint \CondTime in the .mod: convergence held this long ends the EGM motion
+# (with \NoWaitCond too); guidance and streaming stop while RAPID still waits for stop_egm.
+COND_TIME_S = 1e6
 
 # The module's PERS data and their initial values (as in the .mod file).
 PERS_DEFAULTS: dict[str, str] = {
@@ -63,6 +66,7 @@ class LabProgram:
         # The instruction PP stands in after a stop mid-command (None: PP waits for st_cmd).
         self._pp: Callable[[], None] | None = None
         self._pp_cmd = 0
+        self.cond_time_s = COND_TIME_S
 
     @property
     def running(self) -> bool:
@@ -160,6 +164,7 @@ class LabProgram:
         ctl.egm_peer.on_comm_timeout = timed_out.set
         ctl.motion.egm_begin(profile, max_pos_deviation_deg=1000.0)
         ctl.egm_peer.begin(session)
+        guiding, converged_since = True, None
         try:
             while True:
                 if self._halt.is_set():
@@ -169,8 +174,21 @@ class LabProgram:
                 if timed_out.is_set():
                     ctl.add_elog(41822, "No data from the UdpUc device", "EGM CommTimeout")
                     raise RapidError("41822 No data from the UdpUc device (EGM CommTimeout)")
-                if ctl.motion.egm is None:
+                if guiding and ctl.motion.egm is None:
                     raise RapidError("EGM motion stopped (position deviation or halt)")
+                now = time.monotonic()
+                if not guiding or not ctl.egm_peer.converged:
+                    converged_since = None
+                elif converged_since is None:
+                    converged_since = now
+                elif now - converged_since >= self.cond_time_s:
+                    log.info(
+                        "mock RAPID: EGM converged for %.2f s, motion finished",
+                        now - converged_since,
+                    )
+                    guiding = False  # EGMRunX finished; WaitDO stop_egm still waits
+                    ctl.egm_peer.end()
+                    ctl.motion.egm_end()
                 time.sleep(0.004)
         finally:
             ctl.egm_peer.end()

@@ -68,7 +68,10 @@ MODULE StereotapLab
             \z:=[-st_egm_conv_mm, st_egm_conv_mm] \rx:=[-st_egm_conv_deg, st_egm_conv_deg]
             \ry:=[-st_egm_conv_deg, st_egm_conv_deg] \rz:=[-st_egm_conv_deg, st_egm_conv_deg]
             \SampleRate:=st_egm_rate_ms \MaxSpeedDeviation:=st_egm_maxspeeddev;
-        EGMRunPose egm_id, EGM_STOP_HOLD \NoWaitCond \x \y \z \rx \ry \rz \CondTime:=1;
+        ! The motion ends once every axis stays in its band for CondTime, \NoWaitCond or not;
+        ! a short CondTime would end guidance while the PC still streams (the robot holds
+        ! still within 1 mm of a slow path). The session ends on stop_egm instead.
+        EGMRunPose egm_id, EGM_STOP_HOLD \NoWaitCond \x \y \z \rx \ry \rz \CondTime:=1E6;
         WaitDO stop_egm, 1;
         EGMStop egm_id, EGM_STOP_HOLD;
         EGMReset egm_id;
@@ -93,7 +96,7 @@ MODULE StereotapLab
             \J3:=[-st_egm_conv_deg, st_egm_conv_deg] \J4:=[-st_egm_conv_deg, st_egm_conv_deg]
             \J5:=[-st_egm_conv_deg, st_egm_conv_deg] \J6:=[-st_egm_conv_deg, st_egm_conv_deg]
             \SampleRate:=st_egm_rate_ms \MaxSpeedDeviation:=st_egm_maxspeeddev;
-        EGMRunJoint egm_id, EGM_STOP_HOLD \NoWaitCond \J1 \J2 \J3 \J4 \J5 \J6 \CondTime:=1;
+        EGMRunJoint egm_id, EGM_STOP_HOLD \NoWaitCond \J1 \J2 \J3 \J4 \J5 \J6 \CondTime:=1E6;
         WaitDO stop_egm, 1;
         EGMStop egm_id, EGM_STOP_HOLD;
         EGMReset egm_id;

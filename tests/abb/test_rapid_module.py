@@ -1,0 +1,57 @@
+"""The RAPID module the driver ships and the mock's stand-in for it say the same thing."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+import drivers.abb
+from drivers.abb import AbbRobot
+from mocks.abb import rapid
+from protocol.pose import Pose
+from protocol.rig import RobotConfig, SafetyLimits
+from protocol.trajectory import TrajectorySpec, generate_trajectory
+
+MODULE_FILE = Path(drivers.abb.__file__).parent / "rapid" / "StereotapLab.mod"
+HOME = Pose((400.0, 0.0, 300.0), (0.0, 0.0, 1.0, 0.0))
+
+
+def _module_text() -> str:
+    return MODULE_FILE.read_text()
+
+
+def test_mock_pers_data_match_the_module():
+    pers = dict(re.findall(r"PERS\s+\w+\s+(\w+)\s*:=\s*(.+?);", _module_text()))
+    assert {k: v.replace(" ", "") for k, v in pers.items()} == rapid.PERS_DEFAULTS
+
+
+def test_mock_cond_time_matches_the_module():
+    cond_times = [float(v) for v in re.findall(r"\\CondTime:=([-+.\dE]+)", _module_text())]
+    assert len(cond_times) == 2 and set(cond_times) == {rapid.COND_TIME_S}
+
+
+def test_module_cond_time_outlasts_any_run():
+    """Convergence held for CondTime ends EGMRunPose/Joint even with \\NoWaitCond: a short one
+    would end guidance once the robot sat within the band during the pre-roll or a slow path."""
+    assert rapid.COND_TIME_S >= 24 * 3600
+
+
+@pytest.mark.network
+def test_egm_motion_ends_once_converged_for_cond_time(ctl, egm_port):
+    robot = AbbRobot(
+        RobotConfig(host="127.0.0.1", rws_port=ctl.rws_port, egm_port=egm_port), SafetyLimits()
+    )
+    robot.connect()
+    try:
+        robot.move_to(HOME, 100.0)
+        ctl.program.cond_time_s = 0.3  # shorter than the driver's 0.6 s pre-roll on the start
+        spec = TrajectorySpec(
+            stage="z", speed_mm_s=10.0, duration_s=2.0, centre_mm=HOME.position_mm, seed=0
+        )
+        log = robot.follow(generate_trajectory(spec))
+        assert log.aborted and "EGM feedback lost" in log.abort_reason
+        assert ctl.egm_peer.session is None and not ctl.motion.busy
+    finally:
+        robot.close()
