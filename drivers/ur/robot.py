@@ -30,6 +30,7 @@ from drivers.robot import (
 )
 from drivers.safety import MotionGuard, SafetyViolation
 from drivers.ur.convert import pose_from_ur, pose_to_ur
+from protocol.errors import ConfigError
 from protocol.pose import Pose
 from protocol.records import RobotSample
 from protocol.rig import RobotConfig, SafetyLimits
@@ -53,6 +54,8 @@ _EMERGENCY_STOP_BIT = 1 << 7
 _RUNTIME_PLAYING = 2
 _ROBOT_MODE_RUNNING = 7
 _POLL_S = 0.0003
+SERVO_LOOKAHEAD_S = (0.03, 0.2)  # servoL lookahead_time and gain ranges (ur_rtde checks them)
+SERVO_GAIN = (100.0, 2000.0)
 STOP_REASON = "stopped by the operator/runner: stop() was called during the stream"
 
 
@@ -93,6 +96,16 @@ class URRobot:
         servo_gain: float = 600.0,
         stop_decel_mm_s2: float | None = None,
     ):
+        # ur_rtde raises at the first servoL outside these ranges, i.e. mid-run
+        if not SERVO_LOOKAHEAD_S[0] <= servo_lookahead_s <= SERVO_LOOKAHEAD_S[1]:
+            raise ConfigError(
+                f"servo_lookahead_s {servo_lookahead_s} is outside the servoL range "
+                f"{SERVO_LOOKAHEAD_S[0]}..{SERVO_LOOKAHEAD_S[1]} s"
+            )
+        if not SERVO_GAIN[0] <= servo_gain <= SERVO_GAIN[1]:
+            raise ConfigError(
+                f"servo_gain {servo_gain} is outside the servoL range {SERVO_GAIN[0]}..{SERVO_GAIN[1]}"
+            )
         self.config = config
         self.guard = MotionGuard(limits)
         self.rate_hz = config.rtde_frequency_hz

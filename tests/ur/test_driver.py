@@ -13,6 +13,7 @@ from drivers.robot import ConnectionFailed, Robot, RobotNotReady, StreamLog
 from drivers.safety import SafetyViolation
 from drivers.ur import URRobot
 from mocks.ur import MockURController
+from protocol.errors import ConfigError
 from protocol.pose import Pose
 from protocol.rig import RobotConfig, SafetyLimits
 from protocol.trajectory import Trajectory, TrajectorySpec, generate_trajectory
@@ -61,6 +62,14 @@ def _trajectory(duration_s: float = 2.0, speed_mm_s: float = 50.0, seed: int = 1
         seed=seed,
     )
     return generate_trajectory(spec, rate_hz=RATE_HZ)
+
+
+@pytest.mark.parametrize(("lookahead_s", "gain"), [(0.01, 600.0), (0.5, 600.0), (0.05, 5000.0)])
+def test_servo_settings_outside_the_servol_ranges_are_refused_up_front(
+    lookahead_s: float, gain: float
+) -> None:
+    with pytest.raises(ConfigError, match="servoL range"):
+        URRobot(_config(), LIMITS, servo_lookahead_s=lookahead_s, servo_gain=gain)
 
 
 def test_satisfies_the_robot_protocol() -> None:
