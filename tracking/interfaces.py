@@ -53,7 +53,8 @@ class PointTracker(Protocol):
 class StereoMatcher(Protocol):
     """Finds left-image points in the right image of a rectified pair. A matcher that must see
     the whole pair, not a crop around the points, says so with a class attribute
-    `whole_frame = True` (read by `tracking.tracker3d.Tracker3D`)."""
+    `whole_frame = True`; one that reads pixels further from a point than the crop's default
+    margin gives that distance as `reach_px` (both read by `tracking.tracker3d.Tracker3D`)."""
 
     def match(self, left: np.ndarray, right: np.ndarray, points_xy: np.ndarray) -> StereoResult: ...
 

@@ -78,7 +78,9 @@ class Tracker3D:
     `depth_range_mm` bounds the stereo search; after the first frame a matcher that takes
     per-point ranges searches +-`disparity_prior_px` around each point's last inlier disparity
     (3x that around the ensemble median for points without one). `smoothing_half_window` > 0
-    adds a fixed-lag smoother whose delay shows in `latency_s["total_s"]`.
+    adds a fixed-lag smoother whose delay shows in `latency_s["total_s"]`. The rectified crop
+    handed to the matcher reaches `patch_margin_px` beyond the search, or the matcher's
+    `reach_px` where that is larger.
     """
 
     geometry: StereoGeometry
@@ -195,7 +197,7 @@ class Tracker3D:
         if np.any(ok):
             sel = left_rect[ok]
             d_lo, d_hi = (r[ok] for r in self._search_ranges(n))
-            m = self.patch_margin_px
+            m = max(self.patch_margin_px, int(getattr(self.matcher, "reach_px", 0)))
             if getattr(self.matcher, "whole_frame", False):
                 box = Box(0, 0, w, h)
             else:
@@ -281,7 +283,11 @@ class Tracker3D:
         if not np.any(inliers):
             return np.full(3, np.nan), inliers
         shift = np.median(disp[inliers], axis=0)
-        newcomers = ok & ~has_ref & (score >= self.rules.min_score)
+        # A point seen for the first time joins with the checks an inlier passes (bar MAD): a
+        # reference taken from a bad match would keep it out for the rest of the sequence.
+        newcomers = (
+            ok & ~has_ref & (score >= self.rules.min_score) & (epi <= self.rules.max_epipolar_px)
+        )
         self._ref_mm[newcomers] = points_mm[newcomers] - shift
         return self._centre_mm + shift, inliers
 

@@ -3,7 +3,7 @@ with the paper's metric; late-emitting trackers, smoothing, query selection, bad
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pytest
@@ -12,7 +12,7 @@ from tracking_scenes import Sequence, paper_error_mm, sequence
 from protocol.records import FrameMeta, StereoFrame, TrackSample
 from tracking.classical import EpipolarMatcher, LKTracker
 from tracking.geometry import StereoGeometry
-from tracking.interfaces import TrackResult
+from tracking.interfaces import StereoResult, TrackResult
 from tracking.queries import centre_template, template_mask, trackable_points
 from tracking.tracker3d import Tracker3D
 
@@ -135,6 +135,74 @@ def test_a_matcher_that_asks_for_the_whole_frame_gets_it() -> None:
         assert len(samples) == len(seq.frames) and spy.sizes
         assert all((size == (h, w)) == whole for size in spy.sizes), spy.sizes[:2]
         assert np.all(np.isfinite(samples[-1].position_mm))
+
+
+def test_the_crop_covers_what_a_wide_matcher_reads() -> None:
+    # Shifted 20 px windows read 40 px from a point: a fixed 24 px margin gave them replicated
+    # border rows, and right points up to 1.4 px away from those of an ample crop.
+    seq = sequence("xyz", 50.0, 0.6)
+    geometry = StereoGeometry(seq.world.calibration)
+    right = []
+    for margin in (0, 120):
+        matcher = EpipolarMatcher(patch_radius=20, windows="best")
+        tracker = Tracker3D(geometry, LKTracker(), matcher, patch_margin_px=margin)
+        tracker.initialize(seq.frames[0])
+        points = [tracker.last_points.right_rect_px]
+        for frame in seq.frames[1:4]:
+            tracker.update(frame)
+            points.append(tracker.last_points.right_rect_px)
+        right.append(np.array(points))
+    assert np.all(np.isfinite(right[1]))
+    assert np.nanmax(np.abs(right[0] - right[1])) < 0.01
+
+
+@dataclass
+class HiddenAtFirst:
+    """A per-frame tracker whose first point is not visible on the first frame."""
+
+    inner: LKTracker = field(default_factory=LKTracker)
+    latency_frames: int = 0
+
+    def initialize(self, frame: np.ndarray, points_xy: np.ndarray) -> TrackResult:
+        result = self.inner.initialize(frame, points_xy)
+        visible = result.visible.copy()
+        visible[0] = False
+        return replace(result, visible=visible)
+
+    def update(self, frame: np.ndarray) -> list[TrackResult]:
+        return self.inner.update(frame)
+
+    def flush(self) -> list[TrackResult]:
+        return []
+
+
+@dataclass
+class OffRowOnce(EpipolarMatcher):
+    """The classical matcher, answering point 0 of the second call 4 rows and 6 px off."""
+
+    calls: int = 0
+
+    def match_in_range(self, left, right, points_xy, min_disparity_px, max_disparity_px):
+        out = super().match_in_range(left, right, points_xy, min_disparity_px, max_disparity_px)
+        self.calls += 1
+        if self.calls != 2:
+            return out
+        moved = out.points_right_xy.copy()
+        moved[0] += (-6.0, 4.0)
+        return StereoResult(moved, out.score, out.valid)
+
+
+def test_a_point_first_matched_off_its_row_joins_on_a_good_match() -> None:
+    # Its reference was taken from the bad match, which kept it out of the inliers for good.
+    seq = sequence("xyz", 50.0, 0.6)
+    tracker = Tracker3D(StereoGeometry(seq.world.calibration), HiddenAtFirst(), OffRowOnce())
+    tracker.initialize(seq.frames[0])
+    joined = []
+    for frame in seq.frames[1:6]:
+        tracker.update(frame)
+        assert tracker.last_points is not None
+        joined.append(bool(tracker.last_points.inliers[0]))
+    assert joined[0] is False and all(joined[2:]), joined
 
 
 def test_smoothing_holds_back_what_it_reports() -> None:

@@ -106,6 +106,21 @@ class EpipolarMatcher:
     method: DenseMethod = "sgm"
     dense_memory_limit_gb: float = 8.0
 
+    @property
+    def reach_px(self) -> int:
+        """How far from a point (px) the matcher reads the image, along and across the row, for
+        a caller that hands it a crop: shifted windows and the LK refinement of a shifted window
+        reach twice the patch radius, plus the derivative and interpolation kernels."""
+        r = self.patch_radius
+        reach = (r if self.windows == "centred" and not self.fill_occlusions else 2 * r) + 2
+        if self.aggregate:
+            reach = max(reach, self.path_length_px + self.census_radius + 1)
+        if self.fill_occlusions:
+            reach += self.fill_reach_px
+        if self.segments:
+            reach = max(reach, SEGMENT_CONTEXT_ROWS)
+        return reach
+
     def match(self, left: np.ndarray, right: np.ndarray, points_xy: np.ndarray) -> StereoResult:
         """Match `points_xy` (left rectified pixels) into the right image."""
         n = len(check_points(points_xy, left.shape, "left points"))
