@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import re
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -40,8 +41,11 @@ def read_points_csv(path: Path) -> np.ndarray:
     """(N, 2) points from a CSV file with columns x, y (a header row is required)."""
     if not path.is_file():
         raise InputError(f"{path}: points file not found")
-    with path.open(newline="", encoding="utf-8") as fh:
+    # utf-8-sig: spreadsheet programs start a UTF-8 CSV with a byte-order mark
+    with path.open(newline="", encoding="utf-8-sig") as fh:
         reader = csv.DictReader(fh)
+        if reader.fieldnames is not None:
+            reader.fieldnames = [name.strip() for name in reader.fieldnames]
         if reader.fieldnames is None or not {"x", "y"} <= set(reader.fieldnames):
             raise InputError(f"{path}: needs a header with columns x,y")
         try:
@@ -71,10 +75,22 @@ def read_image(path: Path) -> np.ndarray:
     return image
 
 
+def name_order(path: Path) -> tuple[tuple[int, int | str], ...]:
+    """Sort key of a file name with its runs of digits compared as numbers ("f2" before
+    "f10"), so that unpadded frame numbers come in frame order."""
+    return tuple(
+        (0, int(part)) if part.isdigit() else (1, part)
+        for part in re.split(r"(\d+)", path.name)
+        if part
+    )
+
+
 def read_frames(source: Path) -> Iterator[np.ndarray]:
-    """Frames of a video file, or the images of a folder in name order."""
+    """Frames of a video file, or the images of a folder in name order (see `name_order`)."""
     if source.is_dir():
-        files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        files = sorted(
+            (p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=name_order
+        )
         if not files:
             raise InputError(f"{source}: no images in folder")
         for f in files:
@@ -96,14 +112,18 @@ def read_frames(source: Path) -> Iterator[np.ndarray]:
 
 def read_stereo_sequence(source: Path, fps: float) -> Iterator[StereoFrame]:
     """Pairs from a recording run folder (manifest.json) or from left_*/right_* images of a
-    folder, in name order, timed at `fps` when no timestamps are recorded."""
+    folder, in name order (see `name_order`), timed at `fps` when no timestamps are recorded."""
     if (source / "manifest.json").is_file():
         from lab.recording.reader import RunReader
 
         yield from RunReader(source).frames()
         return
-    lefts = sorted(p for p in source.glob("left_*") if p.suffix.lower() in IMAGE_SUFFIXES)
-    rights = sorted(p for p in source.glob("right_*") if p.suffix.lower() in IMAGE_SUFFIXES)
+    lefts = sorted(
+        (p for p in source.glob("left_*") if p.suffix.lower() in IMAGE_SUFFIXES), key=name_order
+    )
+    rights = sorted(
+        (p for p in source.glob("right_*") if p.suffix.lower() in IMAGE_SUFFIXES), key=name_order
+    )
     if not source.is_dir() or not lefts:
         raise InputError(f"{source}: not a run folder or a folder of left_*/right_* images")
     if [p.name[5:] for p in lefts] != [p.name[6:] for p in rights]:
@@ -205,7 +225,9 @@ def stereo_match(
 
 
 def track2d(
-    frames: Annotated[Path, typer.Argument(help="video file or folder of images in name order")],
+    frames: Annotated[
+        Path, typer.Argument(help="video file or folder of images in name order (numbers by value)")
+    ],
     points: Annotated[Path, typer.Option("--points", help="CSV with x,y on the first frame")],
     out: Annotated[Path, typer.Option("--out", help="CSV to write frame,point,x,y,visible,score")],
     backend: Annotated[str, typer.Option("--backend", help=_BACKEND_HELP)] = "classical",

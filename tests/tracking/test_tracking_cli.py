@@ -99,6 +99,37 @@ def test_track2d_on_a_folder_of_images(tmp_path: Path) -> None:
     assert all(r["visible"] == "1" for r in rows)
 
 
+def test_track2d_takes_unpadded_frame_numbers_in_frame_order(tmp_path: Path) -> None:
+    # Sorted as strings, f10 and f11 came between f1 and f2 and the track jumped back and forth.
+    base = texture((160, 240), seed=16)
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for k in range(12):
+        cv2.imwrite(str(frames / f"f{k}.png"), shifted(base, 1.5 * k, 0.0))
+    pts = _points(tmp_path / "in.csv", [(100, 80)])
+    res = _invoke("track2d", str(frames), "--points", str(pts), "--out", str(tmp_path / "o.csv"))
+    assert res.exit_code == 0, res.output
+    xs = [float(r["x"]) for r in _rows(tmp_path / "o.csv")]
+    assert np.allclose(xs, 100 + 1.5 * np.arange(12), atol=0.2), xs
+
+
+def test_points_file_from_a_spreadsheet(tmp_path: Path) -> None:
+    # A byte-order mark before "x" and spaces after the commas read as a header without x,y.
+    left = texture((200, 320), seed=17)
+    cv2.imwrite(str(tmp_path / "l.png"), left)
+    cv2.imwrite(str(tmp_path / "r.png"), shifted(left, -12.0, 0.0))
+    pts = tmp_path / "in.csv"
+    pts.write_text("\ufeffx, y\r\n120, 90\r\n", encoding="utf-8")
+    out = tmp_path / "out.csv"
+    res = _invoke(
+        "stereo-match", str(tmp_path / "l.png"), str(tmp_path / "r.png"),
+        "--points", str(pts), "--out", str(out),
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    row = _rows(out)[0]
+    assert float(row["x"]) == 120.0 and abs(float(row["x_right"]) - 108.0) < 0.1
+
+
 def test_track2d_on_a_video(tmp_path: Path) -> None:
     base = cv2.cvtColor(texture((240, 320), seed=13), cv2.COLOR_GRAY2BGR)
     video = tmp_path / "clip.avi"
