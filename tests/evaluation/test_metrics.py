@@ -7,9 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from lab.evaluation.align import AlignedPaths
 from lab.evaluation.batch import evaluate_runs
 from lab.evaluation.latency import session_latency_s
-from lab.evaluation.metrics import RunResult, evaluate_run
+from lab.evaluation.metrics import RunResult, compute_metrics, evaluate_run, path_errors_mm
 from lab.evaluation.run import RunData, RunMeta
 from lab.report.markdown import summary_table
 from protocol.calibration import CameraToRobot
@@ -81,6 +82,34 @@ def test_known_delay_is_compensated_and_estimated() -> None:
     assert latency == pytest.approx(0.102, abs=0.003)  # their median
     results, _ = evaluate_runs([run], CAL, video_latency_s=None)
     assert results[0].metrics.mean_error_mm < 0.05
+
+
+def test_the_paper_error_is_relative_to_each_paths_own_start() -> None:
+    truth = _path(np.arange(0, 2, 1 / 30))  # robot frame, starting away from the origin
+    error_z = np.linspace(0.0, 3.0, len(truth))
+    tracked = truth - truth[0] + np.array([10.0, -20.0, 100.0])  # starts elsewhere (camera)
+    tracked[:, 2] += error_z
+    assert np.allclose(path_errors_mm(tracked, truth, (0, 1, 2)), error_z)
+    assert np.allclose(path_errors_mm(tracked, truth, (0, 1)), 0.0)
+
+
+def test_spread_median_max_and_shares_within_thresholds() -> None:
+    # per-frame errors 0, 0.5, 1.5, 3.5, 4.5 mm along z (one split 3:4 over y and z):
+    # mean 2, squared deviations sum to 15, so the sample std is sqrt(15 / 4); median 1.5
+    errors = np.array([0.0, 0.5, 1.5, 3.5, 4.5])
+    truth = np.zeros((5, 3))
+    tracked = np.column_stack([np.zeros(5), np.zeros(5), errors])
+    tracked[3] = [0.0, 0.6 * 3.5, 0.8 * 3.5]
+    paths = AlignedPaths(2.0 + np.arange(5) / 30, tracked, truth, n_frames=7, n_valid=5)
+    m = compute_metrics(paths, (0, 1, 2), video_latency_s=0.04)
+    assert m.mean_error_mm == pytest.approx(2.0)
+    assert m.std_error_mm == pytest.approx(np.sqrt(15 / 4))
+    assert m.median_error_mm == pytest.approx(1.5) and m.max_error_mm == pytest.approx(4.5)
+    assert (m.within_1mm, m.within_2mm, m.within_4mm) == pytest.approx((0.4, 0.6, 0.8))
+    assert m.error_x_mm == 0.0 and m.error_y_mm == pytest.approx(0.6 * 3.5 / 5)
+    assert m.error_z_mm == pytest.approx((0.5 + 1.5 + 0.8 * 3.5 + 4.5) / 5)
+    assert m.duration_s == pytest.approx(4 / 30) and (m.n_frames, m.n_valid) == (7, 5)
+    assert m.video_latency_s == 0.04
 
 
 def test_invalid_and_out_of_span_frames_are_dropped() -> None:
