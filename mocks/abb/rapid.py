@@ -35,6 +35,9 @@ STOP_EGM = ("Local", "DRV_1", "stop_egm")
 # EGMRunPose/EGMRunJoint \CondTime in the .mod: convergence held this long ends the EGM motion
 # (with \NoWaitCond too); guidance and streaming stop while RAPID still waits for stop_egm.
 COND_TIME_S = 1e6
+# `ConfL\Off` in the .mod's main: MoveL goes to the closest configuration. With ConfL\On (the
+# controller default) a target whose cf1/cf4/cf6 the linear path does not end in is an error.
+CONFL_ON = False
 
 # The module's PERS data and their initial values (as in the .mod file).
 PERS_DEFAULTS: dict[str, str] = {
@@ -67,6 +70,7 @@ class LabProgram:
         self._pp: Callable[[], None] | None = None
         self._pp_cmd = 0
         self.cond_time_s = COND_TIME_S
+        self.confl_on = CONFL_ON
 
     @property
     def running(self) -> bool:
@@ -137,8 +141,15 @@ class LabProgram:
         """The instruction `cmd` runs, its arguments read now (a resumed move keeps its target)."""
         motion, task = self._ctl.motion, self._ctl.task
         if cmd == CMD_MOVEL:
-            pose, _ = rd.parse_robtarget(self._ctl.get_variable([task, "st_target"]))
+            pose, conf = rd.parse_robtarget(self._ctl.get_variable([task, "st_target"]))
             target, (v_tcp, v_ori) = pose.matrix(), self._speed()
+            if self.confl_on:
+                reached = kin.confdata(kin.inverse(target, motion.joints_rad))
+                if reached[:3] != conf[:3]:
+                    raise RapidError(
+                        f"configuration error (ConfL\\On): target cf1,cf4,cf6 {conf[:3]}, "
+                        f"the linear path ends in {reached[:3]}"
+                    )
             return lambda: motion.move_linear(target, v_tcp, v_ori)
         if cmd == CMD_MOVEABSJ:
             q = np.deg2rad(rd.parse_jointtarget(self._ctl.get_variable([task, "st_jtarget"])))

@@ -5,10 +5,12 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import drivers.abb
 from drivers.abb import AbbRobot
+from drivers.robot import RobotError
 from mocks.abb import rapid
 from protocol.pose import Pose
 from protocol.rig import RobotConfig, SafetyLimits
@@ -32,26 +34,48 @@ def test_mock_cond_time_matches_the_module():
     assert len(cond_times) == 2 and set(cond_times) == {rapid.COND_TIME_S}
 
 
+def test_mock_configuration_check_matches_the_module():
+    main = _module_text().split("PROC main()")[1].split("ENDPROC")[0]
+    assert ("ConfL\\Off;" not in main) == rapid.CONFL_ON
+    assert not rapid.CONFL_ON  # the PC's robtargets carry confdata [0,0,0,0]
+
+
 def test_module_cond_time_outlasts_any_run():
     """Convergence held for CondTime ends EGMRunPose/Joint even with \\NoWaitCond: a short one
     would end guidance once the robot sat within the band during the pre-roll or a slow path."""
     assert rapid.COND_TIME_S >= 24 * 3600
 
 
-@pytest.mark.network
-def test_egm_motion_ends_once_converged_for_cond_time(ctl, egm_port):
-    robot = AbbRobot(
+@pytest.fixture
+def robot(ctl, egm_port):
+    r = AbbRobot(
         RobotConfig(host="127.0.0.1", rws_port=ctl.rws_port, egm_port=egm_port), SafetyLimits()
     )
-    robot.connect()
-    try:
-        robot.move_to(HOME, 100.0)
-        ctl.program.cond_time_s = 0.3  # shorter than the driver's 0.6 s pre-roll on the start
-        spec = TrajectorySpec(
-            stage="z", speed_mm_s=10.0, duration_s=2.0, centre_mm=HOME.position_mm, seed=0
-        )
-        log = robot.follow(generate_trajectory(spec))
-        assert log.aborted and "EGM feedback lost" in log.abort_reason
-        assert ctl.egm_peer.session is None and not ctl.motion.busy
-    finally:
-        robot.close()
+    r.connect()
+    yield r
+    r.close()
+
+
+@pytest.mark.network
+def test_movel_to_another_quadrant_needs_confl_off(ctl, robot):
+    off_axis = Pose((400.0, -20.0, 300.0), HOME.quat_wxyz)  # J1 and J6 below 0 deg
+    ctl.program.confl_on = True
+    with pytest.raises(RobotError, match="configuration error"):
+        robot.move_to(off_axis, 100.0)
+    ctl.program.confl_on = rapid.CONFL_ON
+    robot.move_to(off_axis, 100.0)
+    np.testing.assert_allclose(
+        robot.current_pose().pose.position_mm, off_axis.position_mm, atol=0.01
+    )
+
+
+@pytest.mark.network
+def test_egm_motion_ends_once_converged_for_cond_time(ctl, robot):
+    robot.move_to(HOME, 100.0)
+    ctl.program.cond_time_s = 0.3  # shorter than the driver's 0.6 s pre-roll on the start
+    spec = TrajectorySpec(
+        stage="z", speed_mm_s=10.0, duration_s=2.0, centre_mm=HOME.position_mm, seed=0
+    )
+    log = robot.follow(generate_trajectory(spec))
+    assert log.aborted and "EGM feedback lost" in log.abort_reason
+    assert ctl.egm_peer.session is None and not ctl.motion.busy

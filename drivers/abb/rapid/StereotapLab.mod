@@ -28,6 +28,10 @@ MODULE StereotapLab
 
     PROC main()
         VAR jointtarget here;
+        ! The PC sends robtargets with confdata [0,0,0,0]: MoveL goes to the closest axis
+        ! configuration instead of stopping on a target whose cf1/cf4/cf6 differ (J1, J4 and J6
+        ! sit near 0 deg at the lab pose, so a few mm in -y changes cf1 and cf6).
+        ConfL\Off;
         ! EGM must start from a fine point.
         here := CJointT();
         MoveAbsJ here\NoEOffs, v50, fine, tool0;
