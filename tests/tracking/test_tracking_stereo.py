@@ -83,6 +83,18 @@ def test_bad_input_is_a_clear_error() -> None:
         m.match(img, img, np.zeros((0, 2)))
 
 
+@pytest.mark.parametrize(
+    "deep", [lambda g: g.astype(np.uint16) * 257, lambda g: g.astype(np.float32) / 255.0]
+)
+def test_images_that_are_not_8_bit_are_a_clear_error(deep) -> None:
+    # Clipped to 0..255 they had no texture left (no match, no error); 16-bit colour failed
+    # inside OpenCV's LK.
+    img = texture((50, 80))
+    for left in (deep(img), deep(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))):
+        with pytest.raises(ValueError, match="8-bit"):
+            EpipolarMatcher().match(left, left, np.array([[40.0, 25.0]]))
+
+
 @pytest.fixture(scope="module")
 def motorcycle() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The pair (BGR), its left ground truth and the textured half of the pixels that have one,

@@ -153,3 +153,7 @@ def test_bad_input_is_a_clear_error() -> None:
     tracker.initialize(base, np.array([[60.0, 50.0]]))
     with pytest.raises(ValueError, match="differs"):
         tracker.update(base[:80])
+    with pytest.raises(ValueError, match="8-bit"):
+        tracker.update(base.astype(np.uint16) * 257)
+    with pytest.raises(ValueError, match="8-bit"):
+        LKTracker().initialize(base.astype(np.float32) / 255.0, np.array([[60.0, 50.0]]))

@@ -7,9 +7,14 @@ import numpy as np
 
 
 def to_grey(image: np.ndarray) -> np.ndarray:
-    """H x W x 3 BGR or H x W grey -> H x W uint8 grey."""
+    """H x W x 3 BGR or H x W grey, 8 bits -> H x W uint8 grey. Other depths are refused: a
+    16-bit or 0..1 float image clipped to 0..255 would leave no texture to track."""
+    if image.dtype != np.uint8:
+        raise ValueError(
+            f"expected an 8-bit (uint8) image, got {image.dtype}: scale it to 0..255 first"
+        )
     if image.ndim == 2:
-        return image if image.dtype == np.uint8 else np.clip(image, 0, 255).astype(np.uint8)
+        return image
     if image.ndim == 3 and image.shape[2] == 3:
         return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     raise ValueError(f"expected an H x W x 3 or H x W image, got shape {image.shape}")
