@@ -34,8 +34,11 @@ def select_inliers(
     score: np.ndarray,
     epipolar_px: np.ndarray,
     rules: OutlierRules,
+    mad_axes: tuple[int, ...] = (0, 1, 2),
 ) -> np.ndarray:
-    """Boolean inlier mask over points given their 3D displacements and diagnostics."""
+    """Boolean inlier mask over points given their 3D displacements and diagnostics. The MAD
+    test looks at `mad_axes` only: given positions rather than displacements, depth alone,
+    since x and y spread with the layout of the query points."""
     keep = (
         ok
         & np.all(np.isfinite(displacement_mm), axis=1)
@@ -44,5 +47,6 @@ def select_inliers(
     )
     if np.count_nonzero(keep) >= 3:
         idx = np.flatnonzero(keep)
-        keep[idx] = mad_inliers(displacement_mm[idx], rules.mad_k, rules.mad_floor_mm)
+        values = displacement_mm[idx][:, list(mad_axes)]
+        keep[idx] = mad_inliers(values, rules.mad_k, rules.mad_floor_mm)
     return keep

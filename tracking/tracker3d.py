@@ -271,8 +271,8 @@ class Tracker3D:
         epi = np.abs(left_rect[:, 1] - right_rect[:, 1])
         epi = np.where(np.isfinite(epi), epi, np.inf)
         has_ref = np.all(np.isfinite(self._ref_mm), axis=1)
-        if self._centre_mm is None:
-            first = select_inliers(points_mm, ok, score, epi, self.rules)
+        if self._centre_mm is None:  # no displacement yet: test the depths for agreement
+            first = select_inliers(points_mm, ok, score, epi, self.rules, mad_axes=(2,))
             if not np.any(first):
                 return np.full(3, np.nan), first
             self._ref_mm[first] = points_mm[first]

@@ -13,7 +13,13 @@ from protocol.records import FrameMeta, StereoFrame, TrackSample
 from tracking.classical import EpipolarMatcher, LKTracker
 from tracking.geometry import StereoGeometry
 from tracking.interfaces import StereoResult, TrackResult
-from tracking.queries import centre_template, template_mask, trackable_points
+from tracking.queries import (
+    centre_template,
+    grid_in_mask,
+    polygon_mask,
+    template_mask,
+    trackable_points,
+)
 from tracking.tracker3d import Tracker3D
 
 PAPER_MM = {10.0: 1.1, 50.0: 2.0}  # the paper's 3D error at these speeds (chicken, best case)
@@ -203,6 +209,18 @@ def test_a_point_first_matched_off_its_row_joins_on_a_good_match() -> None:
         assert tracker.last_points is not None
         joined.append(bool(tracker.last_points.inliers[0]))
     assert joined[0] is False and all(joined[2:]), joined
+
+
+def test_points_of_an_l_shaped_polygon_all_start_as_inliers() -> None:
+    # The first frame's MAD test on x and y kept 1 of the 15 points, whose noise then went
+    # into every point's reference: 1.08 mm mean error on this run instead of 0.10 mm.
+    seq = sequence("xyz", 50.0, 0.6)
+    corners = [[860, 440], [1060, 440], [1060, 470], [890, 470], [890, 640], [860, 640]]
+    queries = grid_in_mask(polygon_mask(np.array(corners), seq.frames[0].left.shape), 8)
+    samples = _track(seq, _classical(seq), queries)
+    assert samples[0].n_inliers == samples[0].n_points == len(queries) == 15
+    assert min(s.n_inliers for s in samples) >= 12
+    assert _error(seq, samples) < 0.3
 
 
 def test_smoothing_holds_back_what_it_reports() -> None:

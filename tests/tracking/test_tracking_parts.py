@@ -72,6 +72,20 @@ def test_mad_rejects_the_outlier_and_the_flags() -> None:
     assert np.flatnonzero(~keep).tolist() == [0, 1, 2, 4]
 
 
+def test_mad_on_positions_looks_at_depth_only() -> None:
+    # Eight points along a row and seven down a column (an L): on x and y most points lie
+    # apart from the median, so the test over all axes kept almost none of them.
+    xy = np.vstack(
+        [np.column_stack([np.arange(8.0), np.zeros(8)]), [[0.0, k] for k in range(1, 8)]]
+    )
+    pos = np.column_stack([3.0 * xy, np.full(15, 100.0)])
+    pos[9, 2] += 5.0
+    flags = (np.ones(15, dtype=bool), np.ones(15), np.zeros(15), OutlierRules())
+    assert np.count_nonzero(select_inliers(pos, *flags[:3], flags[3])) < 8
+    keep = select_inliers(pos, *flags[:3], flags[3], mad_axes=(2,))
+    assert np.flatnonzero(~keep).tolist() == [9]
+
+
 def _sample(k: int, x: float, valid: bool = True) -> TrackSample:
     return TrackSample(k, k / 30.0, (x, 0.0, 100.0), 9 if valid else 0, 9)
 
