@@ -1,6 +1,9 @@
 """Optional fixed-lag smoothing of the 3D track: a local quadratic fit centred on each sample
-(exact under constant acceleration, so turns are not cut),
-which holds `half_window` samples back (the 3D tracker adds that delay to the reported latency)."""
+(exact under constant acceleration, so turns are not cut, where it has 4 or more valid
+neighbours: `half_window` >= 2 away from the ends of the stream; with fewer it fits a line, and
+half_window 1 takes the mean of three samples, which cuts turns by a third of the change in
+step), which holds `half_window` samples back (the 3D tracker adds that delay to the reported
+latency)."""
 
 from __future__ import annotations
 
