@@ -73,6 +73,12 @@ class RobotConfig(StrictModel):
         default=0.1, gt=0, description="EGM/RTDE silence that aborts a run"
     )
     tool_offset_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    stop_egm_signal: str = Field(
+        default="Local/DRV_1/stop_egm",
+        pattern=r"^[^/\s]+/[^/\s]+/[^/\s]+$",
+        description="ABB: the RWS path (network/unit/name) of the digital output that ends an "
+        "EGM session",
+    )
 
 
 class CameraConfig(StrictModel):

@@ -33,7 +33,6 @@ from protocol.trajectory import Trajectory
 log = logging.getLogger(__name__)
 
 CMD_IDLE, CMD_MOVEL, CMD_EGM_POSE = 0, 1, 3
-STOP_EGM_SIGNAL = "Local/DRV_1/stop_egm"
 _STOPPED_WAIT_S = 2.0  # how long stop() waits for RAPID to report "stopped" before resetting PP
 _IDLE_WAIT_S = 1.0  # how long a new command waits for the module to clear the previous st_cmd
 _SETTLE_S = 0.2  # keep streaming the final setpoint this long after the trajectory ends
@@ -88,6 +87,13 @@ class AbbRobot:
             except RobotError as err:
                 raise RobotNotReady(
                     f"the StereotapLab RAPID module is not loaded in {cfg.task}: {err}"
+                ) from None
+            try:
+                rws.get_signal(cfg.stop_egm_signal)
+            except RobotError as err:
+                raise RobotNotReady(
+                    f"the EGM stop output {cfg.stop_egm_signal} cannot be read ({err}); "
+                    "set robot.stop_egm_signal to its network/unit/name"
                 ) from None
             if rws.execution() == "running":
                 # Whatever runs now was not commanded by this session: start over from main.
@@ -235,9 +241,9 @@ class AbbRobot:
         the interrupted command (PP to main, st_cmd = 0) so that no later start resumes it."""
         rws = self.rws
         try:
-            rws.set_signal(STOP_EGM_SIGNAL, 1)
+            rws.set_signal(self.config.stop_egm_signal, 1)
         except RobotError as err:
-            log.warning("could not set %s: %s", STOP_EGM_SIGNAL, err)
+            log.warning("could not set %s: %s", self.config.stop_egm_signal, err)
         rws.stop()
         self._streaming = False
         log.info("robot stopped")
@@ -265,7 +271,7 @@ class AbbRobot:
         rws.set_variable("st_error", rd.string(""))
         rws.set_variable("st_egm_rate_ms", rd.num(max(4, 4 * round(1000.0 / cfg.egm_rate_hz / 4))))
         rws.set_variable("st_egm_timeout_s", rd.num(self._egm_timeout_s))
-        rws.set_signal(STOP_EGM_SIGNAL, 0)
+        rws.set_signal(self.config.stop_egm_signal, 0)
         egm.flush()
         rws.set_variable("st_cmd", rd.num(CMD_EGM_POSE))
         self._streaming = True
@@ -345,7 +351,7 @@ class AbbRobot:
     def _end_session(self, log_: StreamLog) -> None:
         rws = self.rws
         ack = rd.numbers(rws.get_variable("st_ack"))[0]
-        rws.set_signal(STOP_EGM_SIGNAL, 1)
+        rws.set_signal(self.config.stop_egm_signal, 1)
         end = time.monotonic() + 5.0
         while time.monotonic() < end:
             if rd.numbers(rws.get_variable("st_ack"))[0] != ack:
