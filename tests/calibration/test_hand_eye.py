@@ -3,13 +3,20 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from calibration.synthetic import make_calibration
 from lab.calibration.board import Board
-from lab.calibration.hand_eye import AffineParts, fit_affine, fit_rigid
+from lab.calibration.hand_eye import (
+    AffineParts,
+    fit_affine,
+    fit_rigid,
+    kfold_residuals_mm,
+    residual_stats,
+)
 from lab.calibration.routine import PoseObservation, board_centre_cam, fit_observations
 from protocol.pose import Pose, rotvec_to_matrix
-from protocol.poses import PoseSetSpec, make_pose_set
+from protocol.poses import PoseSetSpec, grid_positions, make_pose_set
 from tracking.geometry import StereoGeometry
 
 BOARD = Board(9, 6, 3.0)
@@ -100,3 +107,28 @@ def test_rejected_poses_are_recorded_and_left_out() -> None:
     assert result.affine.train.n + result.affine.held_out.n == len(obs) - 1
     assert "pose 3: board not found in left view" in result.summary_markdown()
     assert "rejected" in result.poses_csv().splitlines()[4]
+
+
+def test_kfold_residual_is_each_pose_against_a_fit_without_it() -> None:
+    # one pose 1 mm off: a fit that leaves it out misses it by the full 1 mm; one that includes
+    # it absorbs part of the error (to 0.72 mm affine, 0.88 mm rigid at this corner)
+    robot = grid_positions(PoseSetSpec(counts=(3, 3, 2)))
+    R = rotvec_to_matrix(np.array([0.3, -2.5, 0.4]))
+    cam = (robot - [400.0, -20.0, 310.0]) @ R
+    cam += np.random.default_rng(0).normal(0, 0.01, cam.shape)
+    robot[0, 2] += 1.0
+    for kind in ("affine", "rigid"):
+        per_pose = kfold_residuals_mm(kind, cam, robot, folds=6)
+        assert per_pose.shape == (18,) and np.all(np.isfinite(per_pose))
+        assert per_pose[0] == pytest.approx(1.0, abs=0.05)
+        assert per_pose[1:].max() < 0.3
+
+
+def test_residual_stats_are_mean_sample_std_and_max() -> None:
+    stats = residual_stats(np.array([0.1, 0.2, 0.3]))
+    assert (stats.n, stats.mean_mm, stats.max_mm) == (3, pytest.approx(0.2), 0.3)
+    assert stats.std_mm == pytest.approx(0.1)  # sqrt((0.01 + 0 + 0.01) / (3 - 1))
+    assert stats.per_pose_mm == [0.1, 0.2, 0.3]
+    assert residual_stats(np.array([0.4])).std_mm == 0.0
+    empty = residual_stats(np.zeros(0))
+    assert empty.n == 0 and np.isnan(empty.mean_mm)
