@@ -102,8 +102,18 @@ class Tracker3D:
     _last_disp: np.ndarray | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
-        self._bands = BandRectifier(self.geometry)
         z_lo, z_hi = self.depth_range_mm
+        if not 0.0 < z_lo < z_hi:
+            raise ValueError(
+                f"depth_range_mm must be (near, far) with 0 < near < far, got {self.depth_range_mm}"
+            )
+        if not self.disparity_prior_px > 0.0:
+            raise ValueError(f"disparity_prior_px must be > 0, got {self.disparity_prior_px}")
+        if self.smoothing_half_window < 0:
+            raise ValueError(
+                f"smoothing_half_window must be >= 0, got {self.smoothing_half_window}"
+            )
+        self._bands = BandRectifier(self.geometry)
         fb = self.geometry.focal_px * self.geometry.baseline_mm
         self._disparity_range_px = (fb / z_hi, fb / z_lo)
 

@@ -265,3 +265,18 @@ def test_bad_frames_are_a_clear_error() -> None:
         tracker.initialize(odd)
     with pytest.raises(ValueError, match="outside"):
         tracker.initialize(frame, np.array([[2000.0, 10.0]]))
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"depth_range_mm": (0.0, 300.0)},  # was a ZeroDivisionError
+        {"depth_range_mm": (300.0, 40.0)},
+        {"disparity_prior_px": 0.0},  # a one-disparity search: the depth froze, all valid
+        {"smoothing_half_window": -1},
+    ],
+)
+def test_bad_options_are_a_clear_error(options: dict[str, object]) -> None:
+    geometry = StereoGeometry(sequence("xyz", 50.0, 0.6).world.calibration)
+    with pytest.raises(ValueError, match=next(iter(options))):
+        Tracker3D(geometry, LKTracker(), EpipolarMatcher(), **options)
