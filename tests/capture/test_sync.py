@@ -208,8 +208,13 @@ def test_clock_refitted_from_scratch_after_replug(box):
         box.clock_offset_us = 1_000_000  # rebooted
         box.replug()
         wait_until(lambda: dev.connected and dev.stats.reconnects == 1, 5.0)
-        time.sleep(0.3)  # handshake
-        now = time.monotonic()
-        assert dev.clock.to_host(box.box_us(now)) == pytest.approx(now, abs=0.002)
+
+        def clock_error_s() -> float:
+            clock, now = dev.clock, time.monotonic()
+            return abs(clock.to_host(box.box_us(now)) - now) if clock.ready else float("inf")
+
+        # the handshake runs in its own thread after the reopen: wait for its fit, not a fixed time
+        wait_until(lambda: clock_error_s() < 0.002, 5.0)
+        assert clock_error_s() < 0.002
     finally:
         dev.close()
