@@ -23,5 +23,8 @@ def test_sim_render_writes_pairs_and_calibration(tmp_path: Path) -> None:
 
 
 def test_sim_render_rejects_unknown_phantom(tmp_path: Path) -> None:
-    result = CliRunner().invoke(app, ["sim-render", "--phantom", "wood", "--out", str(tmp_path)])
-    assert result.exit_code != 0
+    out = tmp_path / "sim"
+    result = CliRunner().invoke(app, ["sim-render", "--phantom", "wood", "--out", str(out)])
+    assert result.exit_code == 2  # a usage error, before anything renders
+    assert "Invalid value for --phantom" in result.output
+    assert not out.exists()
