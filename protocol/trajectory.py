@@ -311,8 +311,3 @@ def generate_trajectory(spec: TrajectorySpec, rate_hz: float = 250.0) -> Traject
     position = np.asarray(spec.centre_mm, dtype=float) + offset
     cruise = np.interp(s_t, s_cut, speed) >= 0.999 * v
     return Trajectory(t, position, cruise, spec)
-
-
-def trajectory_seeds(base_seed: int, repetitions: int) -> list[int]:
-    """Distinct seeds for the repetitions of one (stage, velocity) cell."""
-    return [base_seed * 1000 + k for k in range(repetitions)]

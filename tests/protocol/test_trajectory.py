@@ -7,13 +7,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from protocol.plan import ExperimentPlan
 from protocol.pose import Pose, rotvec_to_matrix
 from protocol.trajectory import (
     STAGE_AXES,
     TrajectorySpec,
     as_rotation,
     generate_trajectory,
-    trajectory_seeds,
 )  # fmt: skip
 
 CENTRE = (400.0, 0.0, 300.0)
@@ -75,15 +75,10 @@ def test_same_seed_same_path_and_different_seeds_differ() -> None:
     assert np.abs(a.position_mm - c.position_mm).max() > 5.0
 
 
-def test_three_repetitions_are_unique() -> None:
-    seeds = trajectory_seeds(7, 3)
-    paths = [
-        generate_trajectory(
-            TrajectorySpec(stage="xy", speed_mm_s=20, duration_s=4, seed=s)
-        ).position_mm
-        for s in seeds
-    ]
-    assert len(set(seeds)) == 3
+def test_the_plans_three_repetitions_are_unique_paths() -> None:
+    plan = ExperimentPlan(duration_s=4.0, seed=7)
+    specs = [plan.trajectory_spec("xy", 20.0, rep, CENTRE) for rep in range(3)]
+    paths = [generate_trajectory(spec).position_mm for spec in specs]
     for i in range(3):
         for j in range(i + 1, 3):
             assert np.abs(paths[i] - paths[j]).max() > 5.0
