@@ -231,10 +231,14 @@ def test_a_stop_landing_before_the_stream_begins_still_stops_it(
 
     monkeypatch.setattr(rig.robot, "follow", late_follow)
     _fail_camera_read_at(rig, monkeypatch, 2)  # the first frame after the stream thread started
-    t0 = time.monotonic()
     with pytest.raises(MemoryError):
         execute_run(rig, spec, traj, plan, tmp_path, "classical")
-    assert time.monotonic() - t0 < 2.5  # not the whole 3 s trajectory
     moved = np.linalg.norm(rig.robot.current_pose().pose.position - traj.position_mm[0])
     assert moved < 10.0
-    assert RunReader(tmp_path / spec.run_id).status == "aborted"
+    reader = RunReader(tmp_path / spec.run_id)
+    assert reader.status == "aborted"
+    # not the whole 3 s trajectory: the stream never reached its end (before: 'end' after
+    # 951 samples over 4.5 s), and the feedback it recorded spans well under its duration
+    assert "end" not in [e.kind for e in reader.events()]
+    t_robot_s = [s.t_host_s for s in reader.robot()]
+    assert not t_robot_s or t_robot_s[-1] - t_robot_s[0] < traj.duration_s / 2
