@@ -79,17 +79,25 @@ def test_silent_camera_times_out(xyz_trajectory):
 def test_real_time_mode_paces_frames(xyz_trajectory):
     import time
 
+    source = TrajectoryPoseSource(xyz_trajectory, time.monotonic())
+    asked: list[tuple[float, float]] = []  # (exposure time, when its pose was asked for)
+    pose_at = source.actual_pose_at
+    source.actual_pose_at = lambda t_s: asked.append((t_s, time.monotonic())) or pose_at(t_s)
     cam = MockStereoCamera(
         BlobRenderer(),
-        TrajectoryPoseSource(xyz_trajectory, time.monotonic()),
+        source,
         fps=50,
-        faults=CameraFaults(latency_s=0.02),
+        faults=CameraFaults(latency_s=0.005),  # shorter than a period: reads wait on exposures
+        keep_every_frame=True,  # a stalled reader loses frames (tested below), not this test
     )
     frames = list(iter_frames(cam, count=10))
     now = time.monotonic()
     assert frames[-1].meta.t_left_s <= now + 1e-3  # never delivered before its timestamp
     dt = np.diff([f.meta.t_left_s for f in frames])
     assert np.allclose(dt, 0.02, atol=1e-6)
+    # a live robot's pose at an exposure is known only once that instant has passed
+    assert len(asked) >= 10
+    assert all(asked_at_s >= t_s - 1e-3 for t_s, asked_at_s in asked)
 
 
 def test_slow_reader_loses_frames_like_a_full_grabber_queue(xyz_trajectory):
