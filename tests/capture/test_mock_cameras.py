@@ -57,7 +57,8 @@ def test_skew_and_jitter_show_in_statistics(xyz_trajectory):
     frames = list(iter_frames(cam, count=60))
     stats = cam.stats()
     assert stats.skew_mean_s == pytest.approx(0.008, abs=0.001)
-    assert 0.0005 < stats.skew_std_s < 0.003
+    # each eye jittered uniformly by +/-2 ms: the skew's std is sqrt(2 * 0.004**2 / 12) = 1.63 ms
+    assert stats.skew_std_s == pytest.approx(np.sqrt(2 * 0.004**2 / 12), rel=0.2)
     assert renderer.calls == 60  # one render call per pair ...
     asked_skew_s = [t_right - t_left for t_left, t_right in renderer.requests]
     stamped_skew_s = [f.meta.skew_s for f in frames]
