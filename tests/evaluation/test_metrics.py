@@ -154,3 +154,21 @@ def test_the_summary_shows_runs_without_a_position_instead_of_hiding_them() -> N
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[3] == "2 (1)" and cells[4] == "50%"  # two runs, one with a position
     assert float(cells[5]) == pytest.approx(results[0].metrics.mean_error_mm, abs=1e-3)
+
+
+def test_the_summary_averages_the_protocol_runs_of_each_cell() -> None:
+    # three runs at 30 mm/s off by 1, 2 and 3 mm after the first frame: per-run means k (n-1)/n,
+    # so the cell's mean is 2 (n-1)/n and its sample std across runs (n-1)/n
+    runs = [_run(offset_robot_mm=(0, 0, k), run_id=f"r{k}") for k in (1.0, 2.0, 3.0)]
+    faster = _run(offset_robot_mm=(0, 0, 5.0), run_id="fast")
+    runs.append(replace(faster, meta=replace(faster.meta, velocity_mm_s=40.0)))
+    sweep = _run(offset_robot_mm=(0, 0, 10.0), run_id="sweep")
+    runs.append(replace(sweep, meta=replace(sweep.meta, group="density")))  # not a protocol cell
+    results = [RunResult(r.meta, *evaluate_run(r, CAL)) for r in runs]
+    n = results[0].metrics.n_valid
+    rows = [[c.strip() for c in row.strip("|").split("|")] for row in summary_table(results)[2:]]
+    assert [row[2] for row in rows] == ["30", "40"]
+    assert rows[0][3] == "3 (3)" and rows[1][3] == "1 (1)"
+    assert float(rows[0][5]) == pytest.approx(2.0 * (n - 1) / n, abs=1e-3)
+    assert float(rows[0][6]) == pytest.approx((n - 1) / n, abs=1e-3)
+    assert float(rows[1][5]) == pytest.approx(5.0 * (n - 1) / n, abs=1e-3) and rows[1][6] == "n/a"
