@@ -228,9 +228,17 @@ def _speed_limit(s: np.ndarray, stops: np.ndarray, v: float, a: float) -> np.nda
     return np.minimum(v, np.minimum(up, down))
 
 
-def _time_along(s: np.ndarray, speed: np.ndarray) -> np.ndarray:
+def _time_along(s: np.ndarray, speed: np.ndarray, accel_mm_s2: float) -> np.ndarray:
+    """Time at each arclength sample: constant acceleration between samples; a step that starts
+    and ends at rest (a stroke shorter than the sampling) speeds up and slows down at `accel`."""
+    ds = np.diff(s)
     mean_v = 0.5 * (speed[1:] + speed[:-1])
-    dt = np.diff(s) / np.maximum(mean_v, 1e-12)
+    at_rest = mean_v < 1e-9
+    dt = np.where(
+        at_rest,
+        2.0 * np.sqrt(ds / accel_mm_s2),
+        ds / np.where(at_rest, 1.0, mean_v),
+    )
     return np.concatenate([[0.0], np.cumsum(dt)])
 
 
@@ -279,7 +287,7 @@ def generate_trajectory(spec: TrajectorySpec, rate_hz: float = 250.0) -> Traject
         keep = s < s_end
         s_cut = np.append(s[keep], s_end)
         stops = np.concatenate([[0.0], cusps[cusps < s_end], [s_end]])
-        return float(_time_along(s_cut, _speed_limit(s_cut, stops, v, a_ramp))[-1])
+        return float(_time_along(s_cut, _speed_limit(s_cut, stops, v, a_ramp), a_ramp)[-1])
 
     lo, hi = 0.0, float(s[-1])
     if end_time(hi) < spec.duration_s:
@@ -295,7 +303,7 @@ def generate_trajectory(spec: TrajectorySpec, rate_hz: float = 250.0) -> Traject
     )
     stops = np.concatenate([[0.0], cusps[cusps < s_end], [s_end]])
     speed = _speed_limit(s_cut, stops, v, a_ramp)
-    t_dense = _time_along(s_cut, speed)
+    t_dense = _time_along(s_cut, speed, a_ramp)
     t_dense *= spec.duration_s / t_dense[-1]  # remove the bisection's last nanoseconds
 
     n = int(np.floor(spec.duration_s * rate_hz + 1e-9)) + 1

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from protocol.plan import ExperimentPlan
@@ -34,6 +34,7 @@ def _eroded(mask: np.ndarray, n: int) -> np.ndarray:
     speed=st.sampled_from([10.0, 30.0, 50.0, 80.0]),
     seed=st.integers(0, 10_000),
 )
+@example(stage="z", speed=10.0, seed=1410)  # a first stroke of 0.002 mm: the path stood still
 def test_inside_box_constant_speed_and_bounded_acceleration(
     stage: str, speed: float, seed: int
 ) -> None:
