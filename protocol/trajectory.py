@@ -114,16 +114,20 @@ class Trajectory:
 
 
 def _waypoints_1d(rng: np.random.Generator, half: float, length_needed: float) -> list[np.ndarray]:
+    """Random stops in [-half, half], each at least `half` from the one before: long strokes, so
+    most of a Z run is at cruise speed. From the centre only the two faces are that far."""
     points = [np.zeros(1)]
     total = 0.0
-    min_step = 1.0 * half  # long strokes, so most of a Z run is at cruise speed
     while total < length_needed:
-        for _ in range(1000):
-            cand = rng.uniform(-half, half, size=1)
-            if abs(cand[0] - points[-1][0]) >= min_step:
-                break
-        total += abs(cand[0] - points[-1][0])
-        points.append(cand)
+        at = float(points[-1][0])
+        if at > 0.0:
+            target = rng.uniform(-half, at - half)
+        elif at < 0.0:
+            target = rng.uniform(at + half, half)
+        else:
+            target = half if rng.random() < 0.5 else -half
+        total += abs(target - at)
+        points.append(np.array([target]))
     return points
 
 

@@ -68,6 +68,21 @@ def test_inside_box_constant_speed_and_bounded_acceleration(
     assert steps[-1] <= 0.5 * spec.max_accel_mm_s2 * dt**2 * 1.05 + 1e-6
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_every_z_stroke_but_the_last_spans_half_the_box(seed: int) -> None:
+    """Long strokes, the first one from the centre too, so most of a Z run is at cruise speed."""
+    traj = generate_trajectory(TrajectorySpec(stage="z", speed_mm_s=50.0, seed=seed))
+    z = traj.position_mm[:, 2] - traj.position_mm[0, 2]
+    dz = np.diff(z)
+    moving = np.abs(dz) > 1e-9
+    direction = np.sign(dz[moving])
+    turns = np.flatnonzero(np.diff(direction) != 0)
+    stops = np.concatenate([[0.0], z[moving.nonzero()[0][turns] + 1], [z[-1]]])
+    strokes = np.abs(np.diff(stops))
+    assert len(strokes) >= 3
+    assert strokes[:-1].min() >= 15.0 - 0.05  # stops fall between samples at 250 Hz
+
+
 def test_same_seed_same_path_and_different_seeds_differ() -> None:
     a = generate_trajectory(TrajectorySpec(stage="xyz", speed_mm_s=40, duration_s=5, seed=3))
     b = generate_trajectory(TrajectorySpec(stage="xyz", speed_mm_s=40, duration_s=5, seed=3))
