@@ -18,7 +18,8 @@ from drivers.robot import StreamLog
 from drivers.safety import MotionGuard, SafetyViolation
 from lab.evaluation.run import run_meta_from_spec
 from lab.progress import Progress
-from lab.recording import Recorder
+from lab.recording import Recorder, RunReader
+from lab.resume import ResumeState, resume_state, set_aside
 from lab.rig import Rig
 from protocol.calibration import CameraToRobot
 from protocol.plan import ExperimentPlan, RunSpec
@@ -249,6 +250,14 @@ def execute_run(
     return RunOutcome(spec.run_id, run_dir, status, reason, frames, tracks, summary)
 
 
+def _kept_outcome(reader: RunReader) -> RunOutcome:
+    counts = reader.manifest.counts
+    return RunOutcome(
+        reader.manifest.run_id, reader.run_dir, "complete", "kept from the interrupted session",
+        counts.get("frames", 0), counts.get("tracks", 0), {},
+    )  # fmt: skip
+
+
 def run_plan(
     rig: Rig,
     plan: ExperimentPlan,
@@ -256,17 +265,28 @@ def run_plan(
     backend: str = "classical",
     progress: Progress | None = None,
     cam_to_robot: CameraToRobot | None = None,
+    resume: bool = False,
 ) -> list[RunOutcome]:
     """Execute every run of the plan (checked against the safety limits, and the backend built,
-    before any motion)."""
+    before any motion). `resume` keeps the runs `out_dir/runs` holds complete, as planned, and
+    sets the others aside to run them again (see lab.resume)."""
     runs = planned_trajectories(plan, rig, cam_to_robot)
     check_backends(rig, backend)
     runs_dir = Path(out_dir) / "runs"
+    kept = ResumeState({}, [])
+    if resume:
+        specs = [spec for spec, _ in runs]
+        kept = resume_state(runs_dir, specs, backend, rig.stereo.model_dump(mode="json"))
+        set_aside(kept.redo, Path(out_dir))
+        log.info("resume: %d of %d runs already complete", len(kept.done), len(runs))
     runs_dir.mkdir(parents=True, exist_ok=True)
     outcomes = []
     for k, (spec, traj) in enumerate(runs):
         if progress is not None:
             progress(k, len(runs), spec.run_id)
+        if spec.run_id in kept.done:
+            outcomes.append(_kept_outcome(kept.done[spec.run_id]))
+            continue
         outcomes.append(execute_run(rig, spec, traj, plan, runs_dir, backend))
     if progress is not None:
         progress(len(runs), len(runs), "done")

@@ -79,16 +79,27 @@ def run(
     backend: Annotated[
         str | None, typer.Option("--backend", help="override the rig's tracking backend")
     ] = None,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            "--resume",
+            help="go on with the session in OUT: keep its complete runs, set the others aside "
+            "under OUT/superseded and run them again",
+        ),
+    ] = False,
 ) -> None:
     """Execute the experiment plan on the rig, then evaluate it against the robot's ground truth."""
     config = load_rig(rig_path)
     plan = load_model(ExperimentPlan, plan_path)
     backend = check_backend(backend or config.tracking.backend)
-    fresh_runs_dir(out)
+    if resume:
+        writable_dir(out)
+    else:
+        fresh_runs_dir(out, resumable=True)
     with open_rig(config, _confirm) as rig:
         cam_to_robot = rig.camera_to_robot()
         with progress_bars() as bars:
-            outcomes = run_plan(rig, plan, out, backend, bars("runs"), cam_to_robot)
+            outcomes = run_plan(rig, plan, out, backend, bars("runs"), cam_to_robot, resume=resume)
     evaluation = evaluate_session(out / "runs", cam_to_robot, out)
     aborted = [o for o in outcomes if o.status != "complete"]
     print(

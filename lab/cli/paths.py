@@ -45,9 +45,10 @@ def writable_file(path: Path) -> Path:
     return path
 
 
-def fresh_runs_dir(out: Path) -> Path:
+def fresh_runs_dir(out: Path, resumable: bool = False) -> Path:
     """`out/runs` for a new session: refused where it already holds runs (nothing is overwritten)."""
     runs = writable_dir(out) / "runs"
     if runs.is_dir() and any(runs.iterdir()):
-        raise ConfigError(f"{runs}: already holds runs; choose a new --out folder")
+        hint = " (or --resume to go on with it)" if resumable else ""
+        raise ConfigError(f"{runs}: already holds runs; choose a new --out folder{hint}")
     return runs

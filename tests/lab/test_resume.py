@@ -1,0 +1,94 @@
+"""`run --resume`: complete runs of an interrupted session are kept, the others set aside and
+run again; a folder that does not match the plan is refused before any motion."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lab.experiment import run_plan
+from lab.recording import RunReader
+from lab.resume import SUPERSEDED
+from lab.rig import open_rig
+from protocol.errors import ConfigError
+from protocol.plan import DensitySweep, ExperimentPlan
+from protocol.rig import RigConfig
+
+pytestmark = pytest.mark.network
+
+
+def _plan(**kw) -> ExperimentPlan:
+    base = {
+        "phantoms": ["tissue"],
+        "stages": ["xyz"],
+        "velocities_mm_s": [20.0, 30.0],
+        "repetitions": 1,
+        "duration_s": 1.0,
+        "settle_s": 0.1,
+        "density_sweep": DensitySweep(enabled=False),
+        "record_video": False,
+        "stage_axes": "robot",
+    }
+    return ExperimentPlan(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def rig():
+    with open_rig(RigConfig(rig="mock")) as r:
+        yield r
+
+
+def _crash_in_second_run(rig, monkeypatch: pytest.MonkeyPatch):
+    """A progress callback that makes the second run's first frame read raise, as a crash in
+    the frame loop would."""
+    real_read, armed = rig.camera.read, []
+
+    def read(timeout_s=None):
+        if armed and armed.pop():
+            raise MemoryError("frame buffer exhausted")
+        return real_read(timeout_s)
+
+    monkeypatch.setattr(rig.camera, "read", read)
+    return lambda k, _n, _label: armed.append(k == 1)
+
+
+def test_resume_keeps_complete_runs_and_repeats_the_rest(
+    rig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    plan = _plan()
+    progress = _crash_in_second_run(rig, monkeypatch)
+    with pytest.raises(MemoryError):
+        run_plan(rig, plan, tmp_path, progress=progress)
+    monkeypatch.undo()
+    first, second = sorted((tmp_path / "runs").iterdir())
+    assert RunReader(first).status == "complete" and RunReader(second).status == "aborted"
+    kept_manifest = (first / "manifest.json").read_bytes()
+
+    outcomes = run_plan(rig, plan, tmp_path, resume=True)
+
+    assert [o.status for o in outcomes] == ["complete", "complete"]
+    assert outcomes[0].reason == "kept from the interrupted session"
+    assert (first / "manifest.json").read_bytes() == kept_manifest  # not run again
+    assert RunReader(second).status == "complete"
+    (aside,) = (tmp_path / SUPERSEDED).iterdir()
+    assert aside.name == f"{second.name}-1" and RunReader(aside).status == "aborted"
+
+    again = run_plan(rig, plan, tmp_path, resume=True)  # nothing left to do: nothing moves
+    assert [o.reason for o in again] == ["kept from the interrupted session"] * 2
+    assert len(list((tmp_path / SUPERSEDED).iterdir())) == 1
+
+
+def test_resume_refuses_what_does_not_match_before_any_motion(rig, tmp_path: Path) -> None:
+    run_plan(rig, _plan(velocities_mm_s=[20.0]), tmp_path)
+    before = rig.robot.current_pose().pose.position
+    with pytest.raises(ConfigError, match="another run spec than the plan gives now"):
+        run_plan(rig, _plan(velocities_mm_s=[20.0], seed=7), tmp_path, resume=True)
+    with pytest.raises(ConfigError, match="recorded with backend 'classical', not 'auto'"):
+        run_plan(rig, _plan(velocities_mm_s=[20.0]), tmp_path, "auto", resume=True)
+    (tmp_path / "runs" / "notes").mkdir()
+    with pytest.raises(ConfigError, match="notes: not a run of this plan"):
+        run_plan(rig, _plan(velocities_mm_s=[20.0]), tmp_path, resume=True)
+    assert np.allclose(rig.robot.current_pose().pose.position, before, atol=0.05)
+    assert not (tmp_path / SUPERSEDED).exists()
