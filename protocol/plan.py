@@ -12,6 +12,14 @@ from protocol.trajectory import Rotation, Stage, TrajectorySpec
 Phantom = Literal["tissue", "print3d"]
 
 
+def _all_phantoms() -> list[Phantom]:
+    return ["tissue", "print3d"]
+
+
+def _all_stages() -> list[Stage]:
+    return ["z", "xy", "xyz"]
+
+
 class VirtualMask(BaseModel):
     """A virtual mask hiding the target's boundary: only a centred window of the images stays visible.
 
@@ -72,8 +80,8 @@ class ExperimentPlan(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    phantoms: list[Phantom] = Field(default_factory=lambda: ["tissue", "print3d"], min_length=1)
-    stages: list[Stage] = Field(default_factory=lambda: ["z", "xy", "xyz"], min_length=1)
+    phantoms: list[Phantom] = Field(default_factory=_all_phantoms, min_length=1)
+    stages: list[Stage] = Field(default_factory=_all_stages, min_length=1)
     velocities_mm_s: list[float] = Field(
         default_factory=lambda: [10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0], min_length=1
     )

@@ -35,9 +35,8 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     else:
         s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
         q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
+    q_unit = np.array(q) / np.linalg.norm(q)
+    return q_unit if q_unit[0] >= 0 else -q_unit
 
 
 def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:

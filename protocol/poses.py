@@ -43,7 +43,7 @@ def grid_positions(spec: PoseSetSpec) -> np.ndarray:
         np.linspace(c - s / 2, c + s / 2, n) if n > 1 else np.array([c])
         for c, s, n in zip(spec.centre_mm, spec.size_mm, spec.counts, strict=True)
     ]
-    out = []
+    out: list[tuple[float, float, float]] = []
     for iz, z in enumerate(axes[2]):
         ys = axes[1] if iz % 2 == 0 else axes[1][::-1]
         for iy, y in enumerate(ys):
