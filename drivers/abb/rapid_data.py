@@ -31,9 +31,9 @@ def parse_robtarget(literal: str) -> tuple[Pose, tuple[int, int, int, int]]:
     v = numbers(literal)
     if len(v) < 11:
         raise ValueError(f"not a robtarget: {literal!r}")
-    quat = np.asarray(v[3:7])
-    quat = quat / np.linalg.norm(quat)
-    return Pose(tuple(v[0:3]), tuple(float(q) for q in quat)), tuple(int(c) for c in v[7:11])  # type: ignore[return-value]
+    qw, qx, qy, qz = (float(q) for q in np.asarray(v[3:7]) / np.linalg.norm(v[3:7]))
+    cf1, cf4, cf6, cfx = (int(c) for c in v[7:11])
+    return Pose((v[0], v[1], v[2]), (qw, qx, qy, qz)), (cf1, cf4, cf6, cfx)
 
 
 def jointtarget(joints_deg) -> str:

@@ -88,7 +88,8 @@ class StereoPairer:
         self._stats = PairingStats()
         self._learned: list[float] = []
         self._skews: list[float] = []
-        self._recent: deque[float] = deque(maxlen=learn_pairs)
+        self._drift_window = learn_pairs
+        self._recent: deque[float] = deque(maxlen=self._drift_window)
         self._offset_s = 0.0
         self._consecutive_unpaired = 0
 
@@ -186,7 +187,7 @@ class StereoPairer:
 
     def _check_drift(self, skew_s: float) -> None:
         self._recent.append(skew_s - self._offset_s)
-        if len(self._recent) < self._recent.maxlen:
+        if len(self._recent) < self._drift_window:
             return
         moved = float(np.median(self._recent))
         if abs(moved) > self.drift_limit_s:

@@ -67,7 +67,7 @@ def open_capture(settings: GrabberSettings) -> cv2.VideoCapture:
         )
     v4l2 = settings.api == cv2.CAP_V4L2
     if v4l2:
-        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*settings.fourcc))
+        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter.fourcc(*settings.fourcc))
         cap.set(cv2.CAP_PROP_FRAME_WIDTH, settings.width)
         cap.set(cv2.CAP_PROP_FRAME_HEIGHT, settings.height)
         cap.set(cv2.CAP_PROP_FPS, round(settings.fps))
