@@ -19,7 +19,7 @@ import numpy as np
 
 from drivers.robot import Robot
 from lab.rig import Rig
-from mocks.cameras import CameraFaults, MockStereoCamera
+from mocks.cameras import CameraFaults, MockStereoCamera, PoseSource
 from mocks.world import CheckerboardSpec, StereoWorld, WorldConfig
 from protocol.pose import Pose
 from protocol.rig import RigConfig
@@ -29,6 +29,9 @@ log = logging.getLogger(__name__)
 
 # A grabber delivers a frame some time after its exposure; the lab estimates this, never reads it.
 MOCK_CAPTURE_LATENCY_S = 0.035
+# The mock controllers record the arm's pose every 2-4 ms, later when the renderer holds the GIL:
+# the cameras render an exposure this long after it ended, once its last pose is in the history.
+MOCK_POSE_LAG_S = 0.010
 # The mock controller, the renderer and the tracker share one process (and its GIL), which a real
 # rig's controller does not: feedback gaps up to this long are the simulation's, not the link's.
 MOCK_FEEDBACK_TIMEOUT_S = 0.5
@@ -117,6 +120,21 @@ def _board_centre(mount: WorldMount) -> tuple[float, float, float]:
     return tuple(float(v) for v in np.round(centre))  # type: ignore[return-value]
 
 
+def mock_camera(config: RigConfig, mount: WorldMount, pose_source: PoseSource) -> MockStereoCamera:
+    """The mock rig's cameras: `mount`'s phantom where `pose_source` (the mock controller) says
+    the flange was over each exposure, stamped the capture latency after it."""
+    return MockStereoCamera(
+        mount,
+        pose_source,
+        fps=config.cameras.fps,
+        faults=CameraFaults(latency_s=MOCK_CAPTURE_LATENCY_S),
+        seed=config.mock_seed,
+        keep_every_frame=True,
+        exposure_s=mount.world().config.exposure_s,
+        pose_lag_s=MOCK_POSE_LAG_S,
+    )
+
+
 def build_mock_rig(config: RigConfig) -> Rig:
     """Start the mock controller and cameras for `config` and connect the real driver to them."""
     stack = ExitStack()
@@ -129,14 +147,7 @@ def build_mock_rig(config: RigConfig) -> Rig:
         robot, controller = _mock_robot(config, stack)
         robot.connect()
         stack.callback(robot.close)
-        camera = MockStereoCamera(
-            mount,
-            controller,  # type: ignore[arg-type]
-            fps=config.cameras.fps,
-            faults=CameraFaults(latency_s=MOCK_CAPTURE_LATENCY_S),
-            seed=config.mock_seed,
-            keep_every_frame=True,
-        )
+        camera = mock_camera(config, mount, controller)  # type: ignore[arg-type]
         stack.callback(camera.close)
     except BaseException:
         stack.close()

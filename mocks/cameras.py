@@ -5,9 +5,13 @@ Runs in real time at the configured fps, or on a simulated clock as fast as rend
 With `keep_every_frame`, a renderer slower than the frame rate delivers every exposure late instead
 of losing frames (the poses come from the robot's history, so the images are still exact) until
 `discard_queued()` brings it back to the present.
-Fault switches: dropped frames, timestamp jitter, left/right skew and capture latency (a frame
-is stamped `latency_s` after its exposure, as a real grabber does). Frames go through the same
-StereoPairer as the real cameras.
+In real time an exposure is rendered only once it has ended and the pose source has recorded
+its last instant (`exposure_s / 2 + pose_lag_s` after its centre): a live robot's pose is not
+known ahead of time, and the renderer reads it up to the exposure's end.
+Fault switches: dropped frames, jitter and left/right skew of the exposure instants (the stamps
+follow the exposures exactly), and capture latency (a frame is stamped `latency_s` after its
+exposure's centre, as a real grabber does). Frames go through the same StereoPairer as the real
+cameras.
 """
 
 from __future__ import annotations
@@ -53,7 +57,11 @@ class CameraFaults:
 
 
 class MockStereoCamera:
-    """A StereoCamera that renders `renderer` at `pose_source`'s actual pose, per eye and exposure."""
+    """A StereoCamera that renders `renderer` at `pose_source`'s actual pose, per eye and exposure.
+
+    `exposure_s` is the renderer's exposure (centred on each instant) and `pose_lag_s` how long
+    after an instant `pose_source` has recorded the pose there (its sampling period and more).
+    """
 
     def __init__(
         self,
@@ -66,8 +74,14 @@ class MockStereoCamera:
         tolerance_s: float | None = None,
         seed: int = 0,
         keep_every_frame: bool = False,
+        exposure_s: float = 0.0,
+        pose_lag_s: float = 0.0,
     ) -> None:
+        if exposure_s < 0 or pose_lag_s < 0:
+            raise ValueError("exposure_s and pose_lag_s must not be negative")
         self.fps = fps
+        self.exposure_s = exposure_s
+        self.pose_lag_s = pose_lag_s
         self.keep_every_frame = keep_every_frame
         self.faults = faults or CameraFaults()
         self.simulated = simulated
@@ -87,8 +101,9 @@ class MockStereoCamera:
         t_left = base + self._rng.uniform(-f.jitter_s, f.jitter_s)
         t_right = base + f.skew_s + self._rng.uniform(-f.jitter_s, f.jitter_s)
         pose_at = self._pose_source.actual_pose_at
-        if not self.simulated:  # the scene is only known once it has happened
-            time.sleep(max(max(t_left, t_right) - time.monotonic(), 0.0))
+        if not self.simulated:  # the scene is only known once the exposure has ended
+            t_known = max(t_left, t_right) + 0.5 * self.exposure_s + self.pose_lag_s
+            time.sleep(max(t_known - time.monotonic(), 0.0))
         left, right = self._renderer.render(pose_at, t_left, t_right)
         seq = self._tick
         self._tick += 1

@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import math
+import time
+
 import numpy as np
 import pytest
 
 from capture.standins import BlobRenderer, TrajectoryPoseSource, blob_centroid
 from drivers.cameras import NoFramesError, StereoCamera, iter_frames
+from lab.mock_rig import MOCK_CAPTURE_LATENCY_S, WorldMount, mock_camera
 from mocks.cameras import CameraFaults, MockStereoCamera
+from protocol.pose import Pose
+from protocol.rig import RigConfig
 
 
 def test_frames_show_the_pose_at_exposure_time(xyz_trajectory):
@@ -110,3 +116,36 @@ def test_slow_reader_loses_frames_like_a_full_grabber_queue(xyz_trajectory):
     later = cam.read()
     assert later.meta.left_seq - first.meta.left_seq > 10  # ~20 periods passed, 4 were buffered
     assert cam.stats().gap_drops_left > 10
+
+
+class LiveFlange:
+    """A flange moving at constant velocity whose pose is known, as in the mock controllers'
+    history, only up to its latest 4 ms sample: a later instant reads as that sample."""
+
+    def __init__(self, home: Pose, velocity_mm_s: np.ndarray, t0_s: float) -> None:
+        self.home, self.velocity_mm_s, self.t0_s = home, velocity_mm_s, t0_s
+
+    def exact_pose_at(self, t_s: float) -> Pose:
+        return self.home.with_position(self.home.position + self.velocity_mm_s * (t_s - self.t0_s))
+
+    def actual_pose_at(self, t_s: float) -> Pose:
+        latest_s = math.floor(time.monotonic() / 0.004) * 0.004
+        return self.exact_pose_at(min(t_s, latest_s))
+
+
+def test_live_frames_show_the_whole_exposure():
+    """The mock rig's cameras render an exposure once its last instant is in the robot's
+    history, so a live frame equals the render of the same exposure with the whole path known
+    (rendered as soon as its centre had passed, it showed the motion up to mid-exposure only)."""
+    config = RigConfig()
+    mount = WorldMount.for_rig(config)
+    mount.mount("checkerboard")
+    world = mount.world()
+    robot = LiveFlange(world.home_pose, np.array([0.0, 60.0, -30.0]), time.monotonic())
+    cam = mock_camera(config, mount, robot)
+    frame = cam.read()
+    t_left_s, t_right_s = (
+        t - MOCK_CAPTURE_LATENCY_S for t in (frame.meta.t_left_s, frame.meta.t_right_s)
+    )
+    left, right = world.render(robot.exact_pose_at, t_left_s, t_right_s)
+    assert np.array_equal(frame.left, left) and np.array_equal(frame.right, right)
