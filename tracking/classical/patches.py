@@ -20,7 +20,7 @@ def to_grey(image: np.ndarray) -> np.ndarray:
     raise ValueError(f"expected an H x W x 3 or H x W image, got shape {image.shape}")
 
 
-def parabola_peak(values: np.ndarray, index: int) -> float:
+def parabola_peak(values: np.ndarray, index: int | np.integer) -> float:
     """Sub-sample offset (-0.5..0.5) of the peak at `index` from a parabola through 3 samples."""
     if index <= 0 or index >= len(values) - 1:
         return 0.0

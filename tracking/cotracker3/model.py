@@ -22,6 +22,9 @@ STRIDE = 4
 LATENT_DIM = 128
 INPUT_DIM = 1110
 
+# per refinement iteration: correlation volumes and MLP outputs (one per level), tokens, delta
+RefineTrace = list[dict[str, Tensor | list[Tensor]]]
+
 
 def posenc(x: Tensor, num_degrees: int = 10) -> Tensor:
     """[x, sin(2^k x), sin(2^k x + pi/2)] for k < num_degrees, components inner (4 -> 84)."""
@@ -43,6 +46,8 @@ class CoTracker3Base(nn.Module):
     Attribute names follow the official checkpoints (``fnet``, ``updateformer``, ``corr_mlp``,
     buffer ``time_emb``) so ``scaled_online.pth`` / ``scaled_offline.pth`` load strictly.
     """
+
+    time_emb: Tensor  # registered buffer (1, window_len, INPUT_DIM)
 
     def __init__(
         self,
@@ -118,7 +123,7 @@ class CoTracker3Base(nn.Module):
         vis: Tensor,
         conf: Tensor,
         iters: int,
-        trace: list[dict[str, Tensor]] | None = None,
+        trace: RefineTrace | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Iteratively update tracks over one window.
 

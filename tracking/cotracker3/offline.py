@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor
 
-from tracking.cotracker3.model import CoTracker3Base
+from tracking.cotracker3.model import CoTracker3Base, RefineTrace
 
 
 class CoTracker3Offline(CoTracker3Base):
     """Non-causal tracker over a whole clip (``scaled_offline.pth``, window_len 60)."""
 
-    def __init__(self, window_len: int = 60, **kwargs: int) -> None:
+    def __init__(self, window_len: int = 60, **kwargs: Any) -> None:
         super().__init__(window_len=window_len, **kwargs)
 
     def forward(
@@ -19,7 +21,7 @@ class CoTracker3Offline(CoTracker3Base):
         video: Tensor,
         queries: Tensor,
         iters: int = 4,
-        trace: list[dict[str, Tensor]] | None = None,
+        trace: RefineTrace | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Track queries through a clip.
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -49,7 +50,7 @@ class CoTracker3Online(CoTracker3Base):
     call (``encoder_batch`` = 1, the default) the outputs are unchanged, bit for bit.
     """
 
-    def __init__(self, window_len: int = 16, cache_features: bool = True, **kwargs: int) -> None:
+    def __init__(self, window_len: int = 16, cache_features: bool = True, **kwargs: Any) -> None:
         super().__init__(window_len=window_len, **kwargs)
         self.step = window_len // 2
         self.cache_features = cache_features

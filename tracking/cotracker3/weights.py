@@ -71,7 +71,7 @@ def kind_of(path: Path) -> Kind | None:
     name = path.name.lower()
     for kind in ("offline", "online"):
         if kind in name:
-            return kind  # type: ignore[return-value]
+            return kind
     return None
 
 
