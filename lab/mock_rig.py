@@ -32,6 +32,8 @@ MOCK_CAPTURE_LATENCY_S = 0.035
 # The mock controllers record the arm's pose every 2-4 ms, later when the renderer holds the GIL:
 # the cameras render an exposure this long after it ended, once its last pose is in the history.
 MOCK_POSE_LAG_S = 0.010
+# They hold 120 s of poses: exposures further behind the present are lost, not rendered wrongly.
+MOCK_MAX_BEHIND_S = 100.0
 # The mock controller, the renderer and the tracker share one process (and its GIL), which a real
 # rig's controller does not: feedback gaps up to this long are the simulation's, not the link's.
 MOCK_FEEDBACK_TIMEOUT_S = 0.5
@@ -132,6 +134,7 @@ def mock_camera(config: RigConfig, mount: WorldMount, pose_source: PoseSource) -
         keep_every_frame=True,
         exposure_s=mount.world().config.exposure_s,
         pose_lag_s=MOCK_POSE_LAG_S,
+        max_behind_s=MOCK_MAX_BEHIND_S,
     )
 
 

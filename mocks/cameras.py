@@ -4,7 +4,9 @@ Closed loop: the frames show wherever the (mock) robot really was when the frame
 Runs in real time at the configured fps, or on a simulated clock as fast as rendering allows.
 With `keep_every_frame`, a renderer slower than the frame rate delivers every exposure late instead
 of losing frames (the poses come from the robot's history, so the images are still exact) until
-`discard_queued()` brings it back to the present.
+`discard_queued()` brings it back to the present; an exposure further back than `max_behind_s`
+(what the pose source's history holds) is lost instead, as from a grabber's full queue, since its
+pose would read as the history's oldest.
 In real time an exposure is rendered only once it has ended and the pose source has recorded
 its last instant (`exposure_s / 2 + pose_lag_s` after its centre): a live robot's pose is not
 known ahead of time, and the renderer reads it up to the exposure's end.
@@ -16,6 +18,8 @@ cameras.
 
 from __future__ import annotations
 
+import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,6 +31,8 @@ from drivers.cameras.errors import NoFramesError
 from drivers.cameras.pairing import PairingStats, SideFrame, StereoPairer
 from protocol.pose import Pose
 from protocol.records import StereoFrame
+
+log = logging.getLogger(__name__)
 
 _BUFFERED_FRAMES = 4
 
@@ -60,7 +66,8 @@ class MockStereoCamera:
     """A StereoCamera that renders `renderer` at `pose_source`'s actual pose, per eye and exposure.
 
     `exposure_s` is the renderer's exposure (centred on each instant) and `pose_lag_s` how long
-    after an instant `pose_source` has recorded the pose there (its sampling period and more).
+    after an instant `pose_source` has recorded the pose there (its sampling period and more);
+    `max_behind_s` is how far back it remembers poses (None: forever).
     """
 
     def __init__(
@@ -76,12 +83,17 @@ class MockStereoCamera:
         keep_every_frame: bool = False,
         exposure_s: float = 0.0,
         pose_lag_s: float = 0.0,
+        max_behind_s: float | None = None,
     ) -> None:
         if exposure_s < 0 or pose_lag_s < 0:
             raise ValueError("exposure_s and pose_lag_s must not be negative")
+        if max_behind_s is not None and max_behind_s <= 0:
+            raise ValueError("max_behind_s must be positive")
         self.fps = fps
         self.exposure_s = exposure_s
         self.pose_lag_s = pose_lag_s
+        self.max_behind_s = max_behind_s
+        self.forgotten_frames = 0
         self.keep_every_frame = keep_every_frame
         self.faults = faults or CameraFaults()
         self.simulated = simulated
@@ -97,6 +109,8 @@ class MockStereoCamera:
     def _expose(self) -> list[tuple[str, SideFrame]]:
         """Render one tick: both eyes, each at its own exposure time, stamped after the latency."""
         f = self.faults
+        if not self.simulated and self.keep_every_frame and self.max_behind_s is not None:
+            self._skip_forgotten_ticks(self.max_behind_s)
         base = self._t0_s + self._tick / self.fps
         t_left = base + self._rng.uniform(-f.jitter_s, f.jitter_s)
         t_right = base + f.skew_s + self._rng.uniform(-f.jitter_s, f.jitter_s)
@@ -141,6 +155,22 @@ class MockStereoCamera:
         buffered_s = buffered_frames / self.fps
         if behind > buffered_s:
             self._tick += int((behind - buffered_s) * self.fps)
+
+    def _skip_forgotten_ticks(self, max_behind_s: float) -> None:
+        """Exposures further back than the pose source remembers cannot be rendered: lost."""
+        behind_s = time.monotonic() - max_behind_s - (self._t0_s + self._tick / self.fps)
+        if behind_s <= 0:
+            return
+        lost = math.ceil(behind_s * self.fps)
+        self._tick += lost
+        self.forgotten_frames += lost
+        level = logging.WARNING if self.forgotten_frames == lost else logging.DEBUG  # once loud
+        log.log(
+            level,
+            "mock cameras: %d exposures more than %.0f s behind the present lost (%d so far): "
+            "rendering and tracking are slower than the frame rate",
+            lost, max_behind_s, self.forgotten_frames,
+        )  # fmt: skip
 
     def discard_queued(self) -> None:
         """Drop what is buffered and, in real time, jump to the present exposure."""

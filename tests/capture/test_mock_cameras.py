@@ -149,3 +149,19 @@ def test_live_frames_show_the_whole_exposure():
     )
     left, right = world.render(robot.exact_pose_at, t_left_s, t_right_s)
     assert np.array_equal(frame.left, left) and np.array_equal(frame.right, right)
+
+
+def test_keeping_every_frame_stops_at_what_the_pose_history_holds(xyz_trajectory):
+    """A reader slower than the frame rate gets every exposure late, but none further back than
+    the pose source remembers (its pose would read as the history's oldest): those are lost."""
+    source = TrajectoryPoseSource(xyz_trajectory, time.monotonic())
+    asked: list[tuple[float, float]] = []  # (exposure time, when its pose was asked for)
+    pose_at = source.actual_pose_at
+    source.actual_pose_at = lambda t_s: asked.append((t_s, time.monotonic())) or pose_at(t_s)
+    cam = MockStereoCamera(BlobRenderer(), source, fps=50, keep_every_frame=True, max_behind_s=0.1)
+    first = cam.read()
+    time.sleep(0.4)  # 20 periods
+    frames = [cam.read() for _ in range(3)]
+    assert all(asked_at_s - t_s <= 0.1 + 1e-3 for t_s, asked_at_s in asked)
+    assert frames[0].meta.left_seq - first.meta.left_seq > 10
+    assert cam.forgotten_frames > 10 and cam.stats().seq_drops_left == cam.forgotten_frames
