@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,7 +78,7 @@ class Pose:
 
     @classmethod
     def from_position(
-        cls, position_mm: np.ndarray, quat_wxyz: tuple[float, ...] | None = None
+        cls, position_mm: np.ndarray | Sequence[float], quat_wxyz: tuple[float, ...] | None = None
     ) -> Pose:
         """Pose at `position_mm` with the given (or identity) orientation."""
         p = np.asarray(position_mm, dtype=float)

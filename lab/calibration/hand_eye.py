@@ -199,7 +199,7 @@ def fit_camera_to_robot(
     }
     return CameraToRobot(
         kind=kind,
-        T_robot_cam=M,
+        T_robot_cam=M.tolist(),
         train=residual_stats(res_train),
         held_out=residual_stats(res_held),
         notes=notes,

@@ -9,7 +9,7 @@ import json
 import logging
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -270,7 +270,7 @@ def reject_gross_outliers(observations: Sequence[PoseObservation]) -> tuple[Pose
 
 
 def fit_observations(
-    observations: Sequence[PoseObservation], held_out: Sequence[int]
+    observations: Sequence[PoseObservation], held_out: Iterable[int]
 ) -> CameraToRobotResult:
     """Fit affine and rigid transforms on the usable observations; `held_out` are pose indices.
 
@@ -446,12 +446,10 @@ def read_journal(path: Path, pose_set: PoseSet, setup: str) -> dict[int, PoseObs
         try:
             i = int(d["index"])
             commanded = _pose_from(d["commanded"])
+            reported = _pose_from(d["reported"])
             centre = d["centre_cam_mm"]
-            obs = PoseObservation(
-                i, commanded, _pose_from(d["reported"]),
-                None if centre is None else np.asarray(centre, dtype=float),
-                int(d["n_corners"]), str(d["reason"]),
-            )  # fmt: skip
+            centre_cam_mm = None if centre is None else np.asarray(centre, dtype=float)
+            n_corners, reason = int(d["n_corners"]), str(d["reason"])
         except (KeyError, TypeError, ValueError, IndexError) as err:
             raise ConfigError(
                 f"{path}: line {n} is not a pose observation ({type(err).__name__}: {err}); "
@@ -470,5 +468,5 @@ def read_journal(path: Path, pose_set: PoseSet, setup: str) -> dict[int, PoseObs
                 f"{path}: pose {i} was observed with another stereo calibration or board; "
                 "remove the journal or choose another --out"
             )
-        out[i] = obs
+        out[i] = PoseObservation(i, commanded, reported, centre_cam_mm, n_corners, reason)
     return out

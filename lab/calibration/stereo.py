@@ -166,7 +166,8 @@ def _fit(
     right = [v.right_px.astype(np.float32).reshape(-1, 1, 2) for v in views]  # type: ignore[union-attr]
     _, K1, D1, _, _ = cv2.calibrateCamera(obj, left, image_size, None, None, flags=flags)
     _, K2, D2, _, _ = cv2.calibrateCamera(obj, right, image_size, None, None, flags=flags)
-    rms, K1, D1, K2, D2, R, T, *_, per_view = cv2.stereoCalibrateExtended(
+    # R and T are outputs: None lets OpenCV allocate them, which its stubs do not admit
+    rms, K1, D1, K2, D2, R, T, *_, per_view = cv2.stereoCalibrateExtended(  # type: ignore[call-overload]
         obj, left, right, K1, D1, K2, D2, image_size, None, None,
         flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS, criteria=_CRITERIA,
     )  # fmt: skip

@@ -214,12 +214,12 @@ def stereo_match(
         pts, result.points_right_xy, result.score, result.valid, strict=True
     ):
         answered = bool(np.isfinite(xr) and np.isfinite(yr))
-        right = [float(xr), float(yr)] if answered else ["", ""]
-        rows.append([float(x), float(y), *right, float(s), int(bool(v))])
+        xy_right: list[object] = [float(xr), float(yr)] if answered else ["", ""]
+        rows.append([float(x), float(y), *xy_right, float(s), int(bool(v))])
     write_csv(out, ["x", "y", "x_right", "y_right", "score", "valid"], rows)
-    answered = int(np.count_nonzero(np.isfinite(result.points_right_xy).all(axis=1)))
+    n_answered = int(np.count_nonzero(np.isfinite(result.points_right_xy).all(axis=1)))
     print(
-        f"{answered}/{len(pts)} points answered, {int(np.count_nonzero(result.valid))} passed "
+        f"{n_answered}/{len(pts)} points answered, {int(np.count_nonzero(result.valid))} passed "
         f"the checks -> {out}"
     )
 

@@ -63,11 +63,12 @@ def compute_metrics(
     nan = float("nan")
     if e.size == 0:
         per_axis = (nan, nan, nan)
-        stats = (nan,) * 5
-        within = (nan,) * len(THRESHOLDS_MM)
+        stats = (nan, nan, nan, nan, nan)
+        within = (nan, nan, nan)
         duration = 0.0
     else:
-        per_axis = tuple(float(v) for v in np.abs(paths.tracked_mm - paths.truth_mm).mean(axis=0))
+        ex, ey, ez = (float(v) for v in np.abs(paths.tracked_mm - paths.truth_mm).mean(axis=0))
+        per_axis = (ex, ey, ez)
         stats = (
             float(e.mean()),
             float(e.std(ddof=1)) if e.size > 1 else 0.0,
@@ -75,7 +76,8 @@ def compute_metrics(
             float(np.percentile(e, 95)),
             float(e.max()),
         )
-        within = tuple(float(np.mean(e <= th)) for th in THRESHOLDS_MM)
+        w1, w2, w4 = (float(np.mean(e <= th)) for th in THRESHOLDS_MM)
+        within = (w1, w2, w4)
         duration = float(paths.t_s[-1] - paths.t_s[0])
     return RunMetrics(
         *stats, *per_axis, *within, paths.n_frames, paths.n_valid, duration, video_latency_s

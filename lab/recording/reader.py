@@ -6,7 +6,7 @@ import json
 import logging
 import os
 import socket
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
@@ -109,7 +109,7 @@ class RunReader:
         """Events in order."""
         return read_jsonl(self.run_dir / fmt.EVENTS, fmt.parse_event)
 
-    def frames(self) -> Iterator[StereoFrame]:
+    def frames(self) -> Generator[StereoFrame, None, None]:
         """The recorded pairs, bit-exact, with their original timing; stops at a lost tail."""
         if self.manifest.video.codec == "none":
             raise ConfigError(

@@ -136,6 +136,7 @@ class _EyeWriter:
                         self._finish(done, current, in_segment)
                     writer = self._open(segment, image)
                     current, in_segment = segment, 0
+                assert writer is not None  # segments count from 0: the first item opens one
                 writer.write(image)
                 in_segment += 1
                 self.written += 1
@@ -159,7 +160,7 @@ class _EyeWriter:
         if self.codec == "raw":
             return _RawWriter(path)
         h, w = image.shape[:2]
-        fourcc = cv2.VideoWriter_fourcc(*self.codec)
+        fourcc = cv2.VideoWriter.fourcc(*self.codec)
         writer = cv2.VideoWriter(str(path), cv2.CAP_FFMPEG, fourcc, self.fps, (w, h))
         if not writer.isOpened():
             raise OSError(f"cannot open {path} for {self.codec} video")
