@@ -111,9 +111,9 @@ def _mock_robot(config: RigConfig, stack: ExitStack) -> tuple[Robot, object]:
         if config.robot.host.startswith("127.") and config.robot.host != "127.0.0.1"
         else "127.0.0.2"
     )
-    controller = stack.enter_context(MockURController(host=host))
+    ur_controller = stack.enter_context(MockURController(host=host))
     robot_cfg = config.robot.model_copy(update={"host": host, "feedback_timeout_s": timeout_s})
-    return URRobot(robot_cfg, config.safety), controller
+    return URRobot(robot_cfg, config.safety), ur_controller
 
 
 def _board_centre(mount: WorldMount) -> tuple[float, float, float]:
