@@ -134,6 +134,20 @@ def _make_tracker(rig: Rig, backend: str) -> tuple[Tracker3D, Backends]:
     return Tracker3D(rig.geometry, backends.tracker, backends.matcher), backends
 
 
+def _camera_stats(before: dict[str, object], after: dict[str, object]) -> dict[str, float]:
+    """The camera's counters over one run (they count from when the camera opened); its skew
+    and offset figures as they stand at the run's end."""
+    out = {}
+    for k, v in after.items():
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            continue
+        start = before.get(k)
+        if isinstance(v, int) and isinstance(start, int):
+            v -= start
+        out[f"camera_{k}"] = float(v)
+    return out
+
+
 def execute_run(
     rig: Rig,
     spec: RunSpec,
@@ -174,6 +188,7 @@ def execute_run(
     status, reason = "complete", ""
     stop_error: Exception | None = None
     streamer = _Streamer(rig, traj, recorder)
+    camera_before = asdict(rig.camera.stats())
     try:
         rig.camera.discard_queued()
         recorder.write_robot(rig.robot.current_pose())  # the truth at rest, before streaming
@@ -233,13 +248,7 @@ def execute_run(
             for event in streamer.stream.events if streamer.stream is not None else []:
                 recorder.write_event(event)
             stats = {k: float(v) for k, v in summary.items() if isinstance(v, int | float)}
-            stats.update(
-                {
-                    f"camera_{k}": float(v)
-                    for k, v in asdict(rig.camera.stats()).items()
-                    if isinstance(v, int | float)
-                }
-            )
+            stats.update(_camera_stats(camera_before, asdict(rig.camera.stats())))
         finally:  # the recording is closed whatever failed above
             recorder.close(status, reason, stats)  # type: ignore[arg-type]
             log.info(

@@ -72,6 +72,8 @@ def test_resume_keeps_complete_runs_and_repeats_the_rest(
     assert outcomes[0].reason == "kept from the interrupted session"
     assert (first / "manifest.json").read_bytes() == kept_manifest  # not run again
     assert RunReader(second).status == "complete"
+    manifest = RunReader(second).manifest  # camera counters over this run, not since opening
+    assert 0 < manifest.stats["camera_pairs"] <= manifest.counts["frames"] + 30
     (aside,) = (tmp_path / SUPERSEDED).iterdir()
     assert aside.name == f"{second.name}-1" and RunReader(aside).status == "aborted"
 
