@@ -4,6 +4,7 @@ rig from its config."""
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 from typing import Annotated
 
@@ -20,6 +21,8 @@ from protocol.io import load_model
 from protocol.plan import ExperimentPlan
 from protocol.rig import load_rig
 from tracking.backends import check_backend
+
+log = logging.getLogger(__name__)
 
 
 def _confirm(message: str) -> bool:
@@ -96,15 +99,24 @@ def run(
         writable_dir(out)
     else:
         fresh_runs_dir(out, resumable=True)
-    with open_rig(config, _confirm) as rig:
-        cam_to_robot = rig.camera_to_robot()
-        with progress_bars() as bars:
-            outcomes = run_plan(rig, plan, out, backend, bars("runs"), cam_to_robot, resume=resume)
+    try:
+        with open_rig(config, _confirm) as rig:
+            cam_to_robot = rig.camera_to_robot()
+            with progress_bars() as bars:
+                outcomes = run_plan(
+                    rig, plan, out, backend, bars("runs"), cam_to_robot, resume=resume
+                )
+    except BaseException:
+        if (out / "runs").is_dir() and any((out / "runs").iterdir()):
+            log.warning("the session in %s stopped early: `run ... --resume` goes on with it", out)
+        raise
     evaluation = evaluate_session(out / "runs", cam_to_robot, out)
     aborted = [o for o in outcomes if o.status != "complete"]
     print(
         f"{len(outcomes)} runs, {len(aborted)} aborted; latency {evaluation.latency_s * 1e3:.1f} ms"
     )
+    if aborted:
+        print(f"the same command with --resume runs the {len(aborted)} aborted ones again")
     print(f"report: {evaluation.report}")
 
 
