@@ -24,6 +24,8 @@ def test_targets_inside_pass_outside_fail(guard):
         guard.check_target(Pose((400.0, 0.0, 600.0)))
     with pytest.raises(SafetyViolation, match="not finite"):
         guard.check_target(Pose((np.nan, 0.0, 300.0)))
+    with pytest.raises(SafetyViolation, match="not finite"):
+        guard.check_target(Pose((400.0, 0.0, 300.0), (np.nan, 0.0, 0.0, 0.0)))
 
 
 def test_move_speed_limits(guard):
@@ -64,6 +66,16 @@ def test_path_too_fast_too_jerky_or_outside_fails(guard):
         guard.check_path(t, outside)
 
 
+def test_path_with_times_not_increasing_fails(guard):
+    # a slow 5 mm move: only the order of its times is wrong
+    t = np.linspace(0.0, 1.0, 11)
+    p = np.tile([400.0, 0.0, 300.0], (11, 1))
+    p[:, 0] += np.linspace(0.0, 5.0, 11)
+    guard.check_path(t, p)
+    with pytest.raises(SafetyViolation, match="non-increasing times"):
+        guard.check_path(t[::-1].copy(), p)
+
+
 def test_path_must_start_at_the_robot(guard):
     t = np.linspace(0.0, 1.0, 11)
     p = np.tile([400.0, 0.0, 300.0], (11, 1))
@@ -74,7 +86,9 @@ def test_path_must_start_at_the_robot(guard):
 
 def test_setpoint_checks(guard):
     guard.check_setpoint(np.array([400.0, 0.0, 300.0]), np.array([50.0, 0.0, 0.0]))
-    with pytest.raises(SafetyViolation):
+    with pytest.raises(SafetyViolation, match="outside the workspace"):
         guard.check_setpoint(np.array([600.0, 0.0, 300.0]))
-    with pytest.raises(SafetyViolation):
-        guard.check_setpoint(np.array([400.0, 0.0, 300.0]), np.array([0.0, 120.0, 0.0]))
+    inside = np.array([400.0, 0.0, 300.0])
+    for bad in ([0.0, 120.0, 0.0], [np.nan, 0.0, 0.0], [np.inf, 0.0, 0.0]):
+        with pytest.raises(SafetyViolation, match="speed"):
+            guard.check_setpoint(inside, np.array(bad))
