@@ -190,6 +190,29 @@ def test_target_outside_workspace_is_refused_before_motion(ctl, robot):
     np.testing.assert_allclose(ctl.motion.joints_rad, before)
 
 
+def test_a_setpoint_outside_the_workspace_is_never_sent(ctl, egm_port, monkeypatch):
+    # The per-setpoint check on its own (the path check bypassed): the stream ends at the first
+    # setpoint outside a 10 mm box around the start, the robot stops, and it stays in the box.
+    x, y, z = HOME.position_mm
+    box = SafetyLimits(
+        workspace_min_mm=(x - 5.0, y - 5.0, z - 5.0), workspace_max_mm=(x + 5.0, y + 5.0, z + 5.0)
+    )
+    robot = AbbRobot(_config(ctl, egm_port), box)
+    robot.connect()
+    try:
+        robot.move_to(HOME, 100.0)
+        monkeypatch.setattr(robot.guard, "check_path", lambda *args, **kwargs: None)
+        t_start = time.monotonic()
+        with pytest.raises(SafetyViolation, match="outside the workspace"):
+            robot.follow(_trajectory(2.0))
+        assert ctl.exec_state == "stopped" and not ctl.motion.busy
+        t_end = time.monotonic()
+    finally:
+        robot.close()
+    tcp = np.array([ctl.actual_pose_at(t).position for t in np.arange(t_start, t_end, 0.004)])
+    assert box.contains(tcp, margin_mm=-1.0), np.abs(tcp - HOME.position).max()
+
+
 def test_trajectory_not_starting_at_the_robot_is_refused(ctl, robot):
     robot.move_to(Pose((420.0, 0.0, 300.0), DOWN), 100.0)
     with pytest.raises(SafetyViolation, match="move to its start"):

@@ -130,7 +130,79 @@ def test_targets_outside_the_workspace_are_refused_before_motion(
     dash = HOME.position + np.outer(t, [300.0, 0.0, 0.0])  # 300 mm/s > the 250 mm/s limit
     with pytest.raises(SafetyViolation, match="speed"):
         robot.follow(Trajectory(t, dash, np.ones(len(t), dtype=bool)))
+    with pytest.raises(SafetyViolation, match="acceleration"):
+        robot.move_to(HOME.with_position(HOME.position + 10.0), 50.0, LIMITS.max_accel_mm_s2 * 2)
     assert np.allclose(mock.actual_position_mm(), before, atol=1e-6)
+
+
+def _wait_at_rest(mock: MockURController, timeout_s: float = 2.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while mock.state()["speed_m_s"] != 0.0:
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def test_a_setpoint_outside_the_workspace_is_never_sent(
+    mock: MockURController, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The per-setpoint check on its own (the path check bypassed): the stream ends at the first
+    # setpoint outside a 10 mm box around the start, and the arm stays in the box.
+    mock.restore_link()
+    mock.clear_faults()
+    x, y, z = HOME.position_mm
+    box = SafetyLimits(
+        workspace_min_mm=(x - 5.0, y - 5.0, z - 5.0), workspace_max_mm=(x + 5.0, y + 5.0, z + 5.0)
+    )
+    robot = URRobot(_config(), box)
+    robot.connect()
+    try:
+        robot.move_to(HOME, 100.0)
+        monkeypatch.setattr(robot.guard, "check_path", lambda *args, **kwargs: None)
+        t_start = time.monotonic()
+        run = robot.follow(_trajectory(duration_s=2.0, seed=5))
+        assert _wait_at_rest(mock)
+    finally:
+        robot.close()
+    assert run.aborted and "outside the workspace" in run.abort_reason, run.abort_reason
+    assert run.command_mm and box.contains(np.array(run.command_mm))
+    rows = mock.history.samples()
+    assert box.contains(rows[rows[:, 0] >= t_start, 1:4], margin_mm=-1.0)
+
+
+class _TcpReportedHigher:
+    """Wraps the ur_rtde receive interface: from the `after`-th TCP read on, the reported TCP is
+    `dz_m` higher than the arm's."""
+
+    def __init__(self, rcv: object, after: int, dz_m: float) -> None:
+        self.inner, self.after, self.dz_m, self.reads = rcv, after, dz_m, 0
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.inner, name)
+
+    def getActualTCPPose(self) -> list[float]:
+        self.reads += 1
+        pose = list(self.inner.getActualTCPPose())  # type: ignore[attr-defined]
+        if self.reads >= self.after:
+            pose[2] += self.dz_m
+        return pose
+
+
+def test_feedback_outside_the_workspace_aborts_and_stops_the_arm(
+    robot: URRobot, mock: MockURController
+) -> None:
+    probe = _TcpReportedHigher(robot._rcv, after=50, dz_m=0.3)
+    robot._rcv = probe
+    try:
+        run = robot.follow(_trajectory(duration_s=2.0, seed=6))
+        assert _wait_at_rest(mock)
+    finally:
+        robot._rcv = probe.inner
+    assert run.aborted and "left the safety workspace" in run.abort_reason, run.abort_reason
+    # the stream ended at the first such sample: no setpoint followed it
+    assert len(run.samples) <= 50
+    assert max(run.command_t_s) <= run.samples[-1].t_host_s
 
 
 def test_unreachable_controller_fails_fast_with_a_clear_error() -> None:
