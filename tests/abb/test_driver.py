@@ -10,7 +10,7 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 
-from drivers.abb import AbbRobot
+from drivers.abb import AbbRobot, RwsError
 from drivers.abb.driver import PREROLL_S
 from drivers.robot import ConnectionFailed, Robot, RobotNotReady
 from drivers.safety import SafetyViolation
@@ -252,7 +252,7 @@ def test_motors_off_and_manual_mode_refuse_connect_and_motion(ctl, egm_port, rob
 
 def test_http_503_is_a_clear_error(ctl, egm_port):
     ctl.faults.http_503 = True
-    with pytest.raises(Exception, match="503"):
+    with pytest.raises(RwsError, match=r"controller busy \(503\)"):
         AbbRobot(_config(ctl, egm_port), SafetyLimits()).connect()
 
 
