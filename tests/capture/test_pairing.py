@@ -92,3 +92,32 @@ def test_backwards_timestamps_rejected():
     s.push("left", SideFrame(1.0, 0, IMG))
     with pytest.raises(ValueError, match="backwards"):
         s.push("left", SideFrame(0.5, 1, IMG))
+
+
+@pytest.mark.parametrize("late", ["left", "right"])
+def test_a_wide_window_pairs_the_nearest_frame_when_the_other_eye_drops_one(late):
+    # The eye that drops frame 21 is delivered two periods late, so the other eye's next frames
+    # wait in its queue; that eye is jittered (21 comes 8 ms late). Within a window of 0.8
+    # periods its frame 21 is 25 ms from the other eye's 22: the nearer 22 must get it.
+    rng = np.random.default_rng(0)
+    t = np.arange(60) * P
+    jittered = t + rng.uniform(-0.008, 0.008, t.size)
+    jittered[21] = t[21] + 0.008
+    steady = [(k, v) for k, v in enumerate(t) if k != 21]
+    other = "left" if late == "right" else "right"
+    streams = {other: list(enumerate(jittered)), late: steady}
+    arrivals = sorted(
+        (v + (2 * P if side == late else 0.0), side, k, v)
+        for side, frames in streams.items()
+        for k, v in frames
+    )
+    s = StereoPairer(P, tolerance_s=0.8 * P)
+    pairs = []
+    for _, side, k, v in arrivals:
+        pairs += s.push(side, SideFrame(v, k, IMG))
+    assert len(pairs) == 59
+    assert [
+        (p.meta.left_seq, p.meta.right_seq) for p in pairs if p.meta.left_seq != p.meta.right_seq
+    ] == []
+    stats = s.stats()
+    assert (stats.unpaired_left, stats.unpaired_right) == ((1, 0) if late == "right" else (0, 1))
