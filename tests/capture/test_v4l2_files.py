@@ -136,7 +136,10 @@ def test_stop_never_releases_a_device_its_thread_is_still_grabbing(monkeypatch):
     monkeypatch.setattr(v4l2, "_STOP_WAIT_S", 0.1)
     grabber = v4l2.OpenCVGrabber(v4l2.GrabberSettings("/dev/video-x", W, H, "YUYV", 30), print)
     grabber.start()
-    time.sleep(0.05)
+    deadline = time.monotonic() + 5.0
+    while not cap.in_grab and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert cap.in_grab
     grabber.stop()  # gives up waiting: the thread is inside grab()
     cap.unblock.set()
     assert cap.released.wait(2.0)  # by the thread, once grab() returned
@@ -180,7 +183,9 @@ def test_stamps_stay_in_order_when_stale_frames_fall_back_to_receive_time(monkey
         v4l2.GrabberSettings("/dev/video-x", W, H, "YUYV", 30), lambda f: stamps.append(f.t_s)
     )
     grabber.start()
-    time.sleep(0.2)
+    deadline = time.monotonic() + 5.0
+    while len(stamps) < 3 and time.monotonic() < deadline:
+        time.sleep(0.01)
     grabber.stop()
     assert len(stamps) == 3 and grabber.receive_stamped == 1
     assert stamps == sorted(stamps)
