@@ -4,7 +4,10 @@ One capture thread per device drains its queue as fast as frames come. Each fram
 with the driver's buffer timestamp (CAP_PROP_POS_MSEC, CLOCK_MONOTONIC for uvcvideo) when it is
 plausible, else with the receive time. OpenCV hides V4L2 sequence numbers and the error flag, so
 drops are inferred from timestamp gaps (see pairing.py). Any other OpenCV source (a video file,
-with `api=cv2.CAP_ANY` and `pace=True`) goes through the same path, which is how it is tested.
+with `api=cv2.CAP_ANY` and `pace=True`) goes through the same path, which is how it is tested; a
+paced source is stamped with the time its frame was due on a schedule that the camera's grabbers
+share, as genlocked devices would be, so that a starved thread delays frames but cannot pair
+frame k of one file with frame k+1 of the other.
 """
 
 from __future__ import annotations
@@ -98,8 +101,15 @@ def open_capture(settings: GrabberSettings) -> cv2.VideoCapture:
 class OpenCVGrabber:
     """One device drained by its own thread; each frame goes to `on_frame` with its timestamp."""
 
-    def __init__(self, settings: GrabberSettings, on_frame: Callable[[SideFrame], None]) -> None:
+    def __init__(
+        self,
+        settings: GrabberSettings,
+        on_frame: Callable[[SideFrame], None],
+        start_s: float | None = None,
+    ) -> None:
+        """`start_s`: when a paced source's first frame is due (default: when its thread starts)."""
         self.settings = settings
+        self._start_s = start_s
         self._on_frame = on_frame
         self._cap = open_capture(settings)
         self._stop = threading.Event()
@@ -130,10 +140,13 @@ class OpenCVGrabber:
                 _STOP_WAIT_S,
             )
 
-    def _stamp(self, t_receive_s: float) -> float:
-        """The frame's time: the buffer's if plausible, else the receive time; never decreasing."""
+    def _stamp(self, t_receive_s: float, t_due_s: float) -> float:
+        """The frame's time: a paced source's due time, the buffer's if plausible, else the
+        receive time; never decreasing."""
         t_s, from_driver = t_receive_s, False
-        if self.settings.api == cv2.CAP_V4L2:
+        if self.settings.pace:
+            t_s, from_driver = t_due_s, True
+        elif self.settings.api == cv2.CAP_V4L2:
             t_driver_s = self._cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
             if 0.0 <= t_receive_s - t_driver_s < _MAX_PLAUSIBLE_LATENCY_S:
                 t_s, from_driver = t_driver_s, True
@@ -145,7 +158,7 @@ class OpenCVGrabber:
 
     def _run(self) -> None:
         period = 1.0 / self.settings.fps
-        t0 = time.monotonic()
+        t0 = time.monotonic() if self._start_s is None else self._start_s
         failures = 0
         try:
             while not self._stop.is_set():
@@ -175,7 +188,8 @@ class OpenCVGrabber:
                         )
                     continue
                 failures = 0
-                self._on_frame(SideFrame(self._stamp(t_receive), self.frames, image, t_receive))
+                t_s = self._stamp(t_receive, t0 + self.frames * period)
+                self._on_frame(SideFrame(t_s, self.frames, image, t_receive))
                 self.frames += 1
         except BaseException as err:  # handed to the reader thread, which raises it
             self.error = err
@@ -218,16 +232,17 @@ class V4L2StereoCamera:
             )
 
         self._grabbers: list[OpenCVGrabber] = []
+        start_s = time.monotonic()  # paced sources: frame k of each is due at start_s + k / fps
         try:
             if config.mode == "side_by_side":
                 sbs = settings(config.left_device, 2 * config.width)
-                self._grabbers.append(OpenCVGrabber(sbs, self._split))
+                self._grabbers.append(OpenCVGrabber(sbs, self._split, start_s))
             else:
                 assert config.right_device is not None
                 left = settings(config.left_device, config.width)
-                self._grabbers.append(OpenCVGrabber(left, self._side("left")))
+                self._grabbers.append(OpenCVGrabber(left, self._side("left"), start_s))
                 right = settings(config.right_device, config.width)
-                self._grabbers.append(OpenCVGrabber(right, self._side("right")))
+                self._grabbers.append(OpenCVGrabber(right, self._side("right"), start_s))
         except CameraError:
             self.close()
             raise

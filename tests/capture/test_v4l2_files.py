@@ -54,8 +54,11 @@ def test_pair_of_files_paced_gives_matched_pairs(tmp_path):
         k = f.meta.left_seq
         assert f.meta.right_seq == k
         assert f.left[0, 0, 0] == (k * 5) % 256 and f.right[0, 0, 0] == (k * 5 + 100) % 256
+    # both files run on one schedule: frame k of each is due k / 30 s after the first
     t = np.array([f.meta.t_left_s for f in frames])
-    assert np.median(np.diff(t)) == pytest.approx(1 / 30, abs=0.005)
+    assert np.array_equal(t, [f.meta.t_right_s for f in frames])
+    k = np.array([f.meta.left_seq for f in frames])
+    np.testing.assert_allclose(t - t[0], (k - k[0]) / 30, atol=1e-9)
 
 
 def test_side_by_side_file_splits_halves(tmp_path):
