@@ -16,6 +16,7 @@ from tracking.interfaces import StereoResult, TrackResult
 from tracking.queries import (
     centre_template,
     grid_in_mask,
+    grid_points,
     polygon_mask,
     template_mask,
     trackable_points,
@@ -280,3 +281,41 @@ def test_bad_options_are_a_clear_error(options: dict[str, object]) -> None:
     geometry = StereoGeometry(sequence("xyz", 50.0, 0.6).world.calibration)
     with pytest.raises(ValueError, match=next(iter(options))):
         Tracker3D(geometry, LKTracker(), EpipolarMatcher(), **options)
+
+
+@dataclass
+class Unranged:
+    """The classical matcher without per-point ranges, as a learned one; given
+    `query0_disparity_px`, it answers query 0 with that disparity, on its row."""
+
+    query0_disparity_px: float | None = None
+    inner: EpipolarMatcher = field(default_factory=EpipolarMatcher)
+
+    def match(self, left, right, points_xy):
+        out = self.inner.match(left, right, points_xy)
+        if self.query0_disparity_px is None:
+            return out
+        moved = out.points_right_xy.copy()
+        moved[0] = points_xy[0] - (self.query0_disparity_px, 0.0)
+        return StereoResult(moved, out.score, out.valid)
+
+
+def test_a_match_outside_the_depth_range_is_not_trusted() -> None:
+    # Query 0 is answered at twice the far limit of the default 40..400 mm. Two queries leave
+    # the MAD test nothing to compare: only the depth range keeps it out, and the track is that
+    # of the good query alone.
+    seq = sequence("xyz", 50.0, 0.2)
+    geometry = StereoGeometry(seq.world.calibration)
+    queries = grid_points(centre_template(seq.frames[0].left.shape), 2)[:2]
+    far_px = geometry.focal_px * geometry.baseline_mm / 800.0
+    tracker = Tracker3D(geometry, LKTracker(), Unranged(query0_disparity_px=far_px))
+    both = _track(seq, tracker, queries)
+    assert tracker.last_points is not None
+    assert tracker.last_points.inliers.tolist() == [False, True]
+    assert np.isnan(tracker.last_points.points_cam_mm[0]).all()
+    alone = _track(seq, Tracker3D(geometry, LKTracker(), Unranged()), queries[1:])
+    assert [s.n_inliers for s in both] == [1] * len(seq.frames)
+    # (the two crops differ, which moves the matches by about a micrometre)
+    np.testing.assert_allclose(
+        [s.position_mm for s in both], [s.position_mm for s in alone], atol=0.01
+    )
