@@ -142,7 +142,7 @@ class URRobot:
         except (RuntimeError, ValueError) as err:
             self._disconnect()
             raise ConnectionFailed(f"ur_rtde could not attach to {host}: {err}") from err
-        problems = self._problems()
+        problems = self._settled_problems(expect_some=False)
         if problems:
             self._disconnect()
             raise RobotNotReady(f"UR controller {host}: {'; '.join(problems)}")
@@ -204,6 +204,16 @@ class URRobot:
             out.append("the ur_rtde control script is not running on the controller")
         return out
 
+    def _settled_problems(self, expect_some: bool) -> list[str]:
+        """`_problems()` once the RTDE state shows what the controller just did (refused a
+        command: `expect_some`; started the control script: not), or after the feedback
+        timeout. The receive interface's latest package may predate it by a few cycles, more on
+        a loaded host."""
+        deadline = time.monotonic() + self.config.feedback_timeout_s
+        while bool(problems := self._problems()) != expect_some and time.monotonic() < deadline:
+            time.sleep(1.0 / self.rate_hz)
+        return problems
+
     def state(self) -> ControllerState:
         """Motors (robot mode RUNNING, no stop), remote control and the control script."""
         rcv, _ = self._require()
@@ -252,7 +262,8 @@ class URRobot:
         with self._ctl_lock:  # a blocking moveL: a stop() from another thread waits for it
             reached = ctl.moveL(pose_to_ur(pose), speed_mm_s / 1000.0, accel / 1000.0)
         if not reached:
-            reason = "; ".join(self._problems()) or "the controller did not complete moveL"
+            problems = self._settled_problems(expect_some=True)
+            reason = "; ".join(problems) or "the controller did not complete moveL"
             raise RobotError(f"moveL to {pose.position_mm} failed: {reason}")
         self._await_fresh_sample(rcv)
 
@@ -344,7 +355,8 @@ class URRobot:
                 self._servoing = True
                 sent = ctl.servoL(target, 0.5, 0.5, dt, self.servo_lookahead_s, self.servo_gain)
             if not sent:
-                raise _AbortError("; ".join(self._problems()) or "the controller refused servoL")
+                problems = self._settled_problems(expect_some=True)
+                raise _AbortError("; ".join(problems) or "the controller refused servoL")
             run.command(time.monotonic(), p)
             deadline = t0 + (k + 1) * dt
             while True:

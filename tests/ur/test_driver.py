@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from collections.abc import Iterator
 
 import numpy as np
@@ -232,6 +233,70 @@ def test_protective_stop_mid_run_aborts_and_leaves_the_arm_stopped(
     assert "protective stop" in robot.state().detail
     with pytest.raises(RobotNotReady):
         robot.move_to(HOME, 50.0)
+
+
+class _StaleStatus:
+    """Wraps the ur_rtde receive interface: the safety bits and runtime state it reports lag
+    `lag` reads behind (the first reads give the values it had when wrapped), as when its
+    latest package predates the controller's last change."""
+
+    def __init__(self, rcv: object, lag: int) -> None:
+        self.inner = rcv
+        self.initial = {name: getattr(rcv, name)() for name in self._LAGGED}
+        self._seen = {name: deque([v] * lag) for name, v in self.initial.items()}
+
+    _LAGGED = ("getSafetyStatusBits", "getRuntimeState")
+
+    def __getattr__(self, name: str) -> object:
+        if name not in self._LAGGED:
+            return getattr(self.inner, name)
+
+        def lagged() -> int:
+            self._seen[name].append(getattr(self.inner, name)())
+            return self._seen[name].popleft()
+
+        return lagged
+
+
+def test_a_protective_stop_is_named_even_when_the_feedback_shows_it_late(
+    robot: URRobot, mock: MockURController
+) -> None:
+    # The refused servoL came before a package with the stop bit: the run ended "refused servoL"
+    robot._rcv = _StaleStatus(robot._rcv, lag=5)
+    timer = threading.Timer(0.4, mock.protective_stop)
+    timer.start()
+    try:
+        run = robot.follow(_trajectory(duration_s=3.0, seed=7))
+    finally:
+        timer.join()
+        robot._rcv = robot._rcv.inner
+    assert run.aborted and "protective stop" in run.abort_reason, run.abort_reason
+
+
+def test_connect_waits_for_the_state_after_the_control_script_starts(
+    mock: MockURController, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The receive interface opens before the control script runs; a package from before then
+    # said "the control script is not running" and connect() refused a ready controller.
+    import rtde_receive
+
+    mock.restore_link()
+    mock.clear_faults()
+    real = rtde_receive.RTDEReceiveInterface
+    wrapped: list[_StaleStatus] = []
+
+    def opened(*args: object) -> _StaleStatus:
+        wrapped.append(_StaleStatus(real(*args), lag=5))
+        return wrapped[0]
+
+    monkeypatch.setattr(rtde_receive, "RTDEReceiveInterface", opened)
+    robot = URRobot(_config(), LIMITS)
+    robot.connect()
+    try:
+        assert wrapped[0].initial["getRuntimeState"] != 2  # the script was not running yet
+        assert robot.state().program_running
+    finally:
+        robot.close()
 
 
 def test_lost_connection_mid_run_aborts_within_the_feedback_timeout(
