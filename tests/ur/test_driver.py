@@ -97,9 +97,13 @@ def test_follow_streams_with_feedback_at_the_controller_rate(
     # one sample per RTDE package: controller-clock spacing is the period; few polls missed
     t_robot = np.array([s.t_robot_s for s in run.samples])
     assert np.median(np.diff(t_robot)) == pytest.approx(1.0 / RATE_HZ, rel=1e-6)
-    # a starved host misses some packages (ur_rtde keeps only the latest); bound it loosely
-    assert run.loss_fraction < 0.25
-    assert run.feedback_rate_hz() > 0.7 * RATE_HZ
+    # a starved host misses packages (ur_rtde keeps only the latest; 38 % on a loaded 2-core
+    # machine): each gap is whole periods, and every package in one counts as lost
+    steps = np.diff(t_robot) * RATE_HZ
+    np.testing.assert_allclose(steps, np.round(steps), atol=1e-6)
+    assert np.all(np.round(steps) >= 1)
+    assert run.lost == int(np.sum(np.round(steps) - 1))
+    assert run.loss_fraction < 0.5
     assert len(run.command_t_s) == len(traj.resample(RATE_HZ).t_s)
     t, p = run.positions_mm()
     # feedback agrees with the arm's actual pose history on the host clock
@@ -115,6 +119,22 @@ def test_follow_streams_with_feedback_at_the_controller_rate(
     assert mock.state()["mode"] == "idle"
     kinds = [e.kind for e in run.events]
     assert kinds[0] == "start" and kinds[-1] == "end"
+
+
+def test_packages_missed_while_the_host_stalls_count_as_lost(robot: URRobot) -> None:
+    # ur_rtde keeps only the latest package: five 20 ms stalls of the stream each miss at least
+    # four of them, and every package missed is counted
+    seen: list[int] = []
+
+    def stall(sample: object) -> None:
+        seen.append(1)
+        if len(seen) % 40 == 0 and len(seen) <= 200:
+            time.sleep(0.02)
+
+    run = robot.follow(_trajectory(duration_s=1.2, seed=8), on_sample=stall)
+    assert not run.aborted, run.abort_reason
+    steps = np.round(np.diff([s.t_robot_s for s in run.samples]) * RATE_HZ)
+    assert run.lost == int(np.sum(steps - 1)) >= 5 * 4
 
 
 def test_targets_outside_the_workspace_are_refused_before_motion(
