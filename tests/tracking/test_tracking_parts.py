@@ -72,6 +72,14 @@ def test_mad_rejects_the_outlier_and_the_flags() -> None:
     assert np.flatnonzero(~keep).tolist() == [0, 1, 2, 4]
 
 
+def test_mad_threshold_is_k_robust_sigmas() -> None:
+    # median 0 and MAD 1, so one robust sigma is 1.4826 and k = 3.5 puts the bound at 5.19:
+    # 5.0 stays, -5.4 goes (a doubled k or a sigma of one MAD would treat them alike)
+    z = np.array([-5.4, -2.0, -1.0, 0.0, 0.0, 0.0, 1.0, 2.0, 5.0])
+    values = np.column_stack([np.zeros(9), np.zeros(9), z])
+    assert mad_inliers(values, 3.5, 0.2).tolist() == [False] + [True] * 8
+
+
 def test_mad_on_positions_looks_at_depth_only() -> None:
     # Eight points along a row and seven down a column (an L): on x and y most points lie
     # apart from the median, so the test over all axes kept almost none of them.
