@@ -150,6 +150,20 @@ def test_writer_killed_with_sigkill_leaves_readable_incomplete_run(tmp_path, cod
     assert len(reader.robot()) >= 8 * 60
 
 
+def test_a_torn_last_record_is_skipped_but_a_damaged_one_mid_file_is_an_error(tmp_path) -> None:
+    # Skipping any unreadable line would silently cut a run at a damaged record.
+    with Recorder(tmp_path / "run", 30.0, codec="none") as rec:
+        for k in range(5):
+            rec.write_robot(RobotSample(k / 250, 0.0, Pose.from_position(np.array([k, 0, 1.0])), k))
+    path = tmp_path / "run" / fmt.ROBOT
+    lines = path.read_text().splitlines(keepends=True)
+    path.write_text("".join(lines) + lines[0][:20])  # a killed writer's half line
+    assert [s.seq for s in RunReader(tmp_path / "run").robot()] == [0, 1, 2, 3, 4]
+    path.write_text("".join(lines[:2]) + lines[2][:20] + "\n" + "".join(lines[3:]))
+    with pytest.raises(json.JSONDecodeError):
+        RunReader(tmp_path / "run").robot()
+
+
 def test_a_run_without_video_keeps_timing_and_refuses_replay(tmp_path) -> None:
     image = np.zeros((8, 8, 3), np.uint8)
     with Recorder(tmp_path / "run", 30.0, codec="none") as rec:
