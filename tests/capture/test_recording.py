@@ -169,6 +169,7 @@ def test_a_run_without_video_keeps_timing_and_refuses_replay(tmp_path) -> None:
     with Recorder(tmp_path / "run", 30.0, codec="none") as rec:
         for k in range(3):
             assert rec.write_frame(StereoFrame(image, image, FrameMeta(k, k / 30, k / 30)))
+        assert RunReader(tmp_path / "run").status == "recording"  # its writer is this process
     reader = RunReader(tmp_path / "run")
     assert reader.status == "complete" and len(reader.frame_index()) == 3
     assert not (tmp_path / "run" / "left").exists()
