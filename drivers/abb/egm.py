@@ -1,8 +1,10 @@
 """EGM client on the project's own schema: newest datagram per cycle, host-clock stamps, loss counts.
 
 The robot sends EgmRobot first (every 4 ms); the client answers each with an EgmSensor pose. Each
-`receive` drains the socket and keeps only the newest datagram (older ones are counted as stale),
-stamps arrival with time.monotonic() and maps the robot's `header.tm` onto the host clock.
+`receive` drains the socket and keeps only the newest datagram by sequence number (the others
+drained with it count as stale), stamps arrival with time.monotonic() and maps the robot's
+`header.tm` onto the host clock. A datagram that arrives after a newer one was returned (reordered
+on the way) is dropped and counted as late: its sequence number was already counted as lost.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import select
 import socket
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -20,6 +23,8 @@ from drivers.robot import ClockMap
 from protocol.pose import Pose
 
 log = logging.getLogger(__name__)
+
+_REORDER_WINDOW = 1000  # a sequence number further behind the last one is a restarted count
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,6 +58,8 @@ class EgmClient:
         self._tm_wraps = 0
         self.received = 0
         self.stale = 0
+        self.late = 0
+        self._last_seq: int | None = None
 
     @property
     def port(self) -> int:
@@ -64,7 +71,8 @@ class EgmClient:
         self._sock.close()
 
     def flush(self) -> None:
-        """Drop every queued datagram (before a new session)."""
+        """Drop every queued datagram (before a new session, which may count from anew)."""
+        self._last_seq = None
         while True:
             try:
                 self._sock.recvfrom(65536)
@@ -73,30 +81,47 @@ class EgmClient:
 
     def receive(self, timeout_s: float) -> EgmFeedback | None:
         """The newest EgmRobot within `timeout_s`, or None when the robot stayed silent."""
-        readable, _, _ = select.select([self._sock], [], [], timeout_s)
-        if not readable:
-            return None
-        newest: tuple[bytes, tuple[str, int], float] | None = None
+        deadline = time.monotonic() + timeout_s
+        while True:
+            readable, _, _ = select.select(
+                [self._sock], [], [], max(deadline - time.monotonic(), 0)
+            )
+            if not readable:
+                return None
+            newest = self._drain()
+            if newest is not None:
+                msg, addr, t_host = newest
+                self._robot_addr = addr
+                self.received += 1
+                self._last_seq = int(msg.header.seqno)
+                return self._feedback(msg, t_host)
+
+    def _drain(self) -> tuple[Any, tuple[str, int], float] | None:
+        """Read every queued datagram; the one with the highest sequence number newer than the
+        last returned (None if there is none)."""
+        newest: tuple[Any, tuple[str, int], float] | None = None
         while True:
             try:
                 data, addr = self._sock.recvfrom(65536)
             except (BlockingIOError, OSError):
-                break
-            if newest is not None:
+                return newest
+            t_host = time.monotonic()
+            msg = pb.EgmRobot()
+            try:
+                msg.ParseFromString(data)
+            except Exception:
+                log.warning("EGM: unparsable datagram from %s", addr)
+                continue
+            seq = int(msg.header.seqno)
+            if self._last_seq is not None and _behind(seq, self._last_seq):
+                self.late += 1
+            elif newest is None:
+                newest = (msg, addr, t_host)
+            elif _behind(seq, int(newest[0].header.seqno)):
                 self.stale += 1
-            newest = (data, addr, time.monotonic())
-        if newest is None:
-            return None
-        data, addr, t_host = newest
-        msg = pb.EgmRobot()
-        try:
-            msg.ParseFromString(data)
-        except Exception:
-            log.warning("EGM: unparsable datagram from %s", addr)
-            return None
-        self._robot_addr = addr
-        self.received += 1
-        return self._feedback(msg, t_host)
+            else:
+                self.stale += 1
+                newest = (msg, addr, t_host)
 
     def _feedback(self, msg, t_host: float) -> EgmFeedback:
         tm = int(msg.header.tm)
@@ -148,3 +173,8 @@ class EgmClient:
             log.warning("EGM send failed: %s", err)
             return False
         return True
+
+
+def _behind(seq: int, ref: int) -> bool:
+    """True when uint32 sequence number `seq` is `ref` or up to the reorder window before it."""
+    return (ref - seq) % 2**32 < _REORDER_WINDOW

@@ -98,6 +98,7 @@ class EgmPeer:
         self._last_sensor_t = 0.0
         self.sent = 0
         self.dropped = 0
+        self.dropped_seqs: list[int] = []  # sequence numbers of the datagrams the loss fault ate
         self.received = 0
         self.converged = False
         self._due = False
@@ -217,6 +218,7 @@ class EgmPeer:
             return
         if self._faults.egm_loss > 0 and self._rng.random() < self._faults.egm_loss:
             self.dropped += 1
+            self.dropped_seqs.append(self._seq & 0xFFFFFFFF)
             return
         data = self._robot_message(now).SerializeToString()
         delay = self._faults.egm_latency_s

@@ -160,8 +160,14 @@ def test_follow_with_loss_and_jitter_completes_and_reports_loss(ctl, robot):
     ctl.faults.egm_loss, ctl.faults.egm_jitter_s = 0.05, 0.002
     log = robot.follow(_trajectory(2.0))
     assert not log.aborted, log.abort_reason
-    assert 0.02 < log.loss_fraction < 0.15
-    assert abs(log.lost - ctl.egm_peer.dropped) <= 0.3 * ctl.egm_peer.dropped + 5
+    first, last = log.samples[0].seq, log.samples[-1].seq
+    assert len(log.samples) + log.stale + log.lost == last - first + 1
+    assert np.all(np.diff([s.seq for s in log.samples]) > 0)  # never an older one after a newer
+    # lost: each datagram the fault dropped, and any that came after a newer one (reordered by
+    # the jitter on a loaded host: 15 % loss then, counted as lost although received)
+    dropped = sum(first < seq < last for seq in ctl.egm_peer.dropped_seqs)
+    assert dropped <= log.lost <= dropped + robot._egm.late
+    assert dropped > 0.02 * (last - first)
 
 
 def test_lost_feedback_aborts_and_stops_the_robot(ctl, robot):
