@@ -122,9 +122,15 @@ def _follow_matches_the_mock_dynamics(ctl, robot):
     predicted = _predicted_positions(log, traj, q_start, ctl.profile)
     err = np.linalg.norm(p[1 : len(predicted) + 1] - predicted, axis=1)
     assert np.median(err) < 0.1, np.median(err)
+    # each setpoint is the path at the time of the feedback it answers, the pre-roll at its start
+    c_t = np.array(log.command_t_s) - log.t_start_s
+    expected = traj.position_at(np.clip(c_t, 0.0, traj.duration_s))
+    np.testing.assert_allclose(np.array(log.command_mm), expected, atol=1e-9)
+    # so the arm follows the path, as far as the host keeps up (standing still: 10 mm; a host
+    # starved to 130 Hz feedback: up to 2.6 mm)
     moving = t >= log.t_start_s
     ref = traj.position_at(t[moving] - log.t_start_s)
-    assert np.mean(np.linalg.norm(p[moving] - ref, axis=1)) < 2.0  # it does follow the path
+    assert np.mean(np.linalg.norm(p[moving] - ref, axis=1)) < 4.0
     assert not ctl.motion.busy and ctl.egm_peer.session is None  # session ended, robot holds
 
 
