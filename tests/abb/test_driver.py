@@ -268,6 +268,21 @@ def test_http_503_is_a_clear_error(ctl, egm_port):
         AbbRobot(_config(ctl, egm_port), SafetyLimits()).connect()
 
 
+def test_egm_sent_to_another_port_aborts_with_the_reason_and_stops(egm_port, free_port):
+    # the controller's UDPUC device names a port the driver does not listen on
+    with MockIrc5(egm_remote=("127.0.0.1", free_port())) as ctl:
+        robot = AbbRobot(_config(ctl, egm_port, connect_timeout_s=0.5), SafetyLimits())
+        robot.connect()
+        try:
+            robot.move_to(HOME, 100.0)
+            log = robot.follow(_trajectory(1.0))
+            assert log.aborted and "no EGM data from the robot" in log.abort_reason
+            assert ctl.exec_state == "stopped" and ctl.egm_peer.session is None
+            assert ctl.variables["st_cmd"] == "0"
+        finally:
+            robot.close()
+
+
 def test_controller_comm_timeout_ends_the_session(ctl, robot):
     robot.move_to(HOME, 100.0)
     ctl.faults.ignore_sensor = True
