@@ -188,8 +188,12 @@ def test_a_setpoint_outside_the_workspace_is_never_sent(
         robot.close()
     assert run.aborted and "outside the workspace" in run.abort_reason, run.abort_reason
     assert run.command_mm and box.contains(np.array(run.command_mm))
+    # past the last setpoint the arm goes on for at most the servo lookahead, then brakes
+    traj = _trajectory(duration_s=2.0, seed=5)
+    v_mm_s = float(np.linalg.norm(traj.velocity_mm_s(), axis=1).max())
+    reach_mm = v_mm_s * robot.servo_lookahead_s + v_mm_s**2 / (2 * robot.stop_decel_mm_s2)
     rows = mock.history.samples()
-    assert box.contains(rows[rows[:, 0] >= t_start, 1:4], margin_mm=-1.0)
+    assert box.contains(rows[rows[:, 0] >= t_start, 1:4], margin_mm=-reach_mm)
 
 
 class _TcpReportedHigher:
