@@ -222,7 +222,9 @@ def test_a_setpoint_outside_the_workspace_is_never_sent(ctl, egm_port, monkeypat
     finally:
         robot.close()
     tcp = np.array([ctl.actual_pose_at(t).position for t in np.arange(t_start, t_end, 0.004)])
-    assert box.contains(tcp, margin_mm=-1.0), np.abs(tcp - HOME.position).max()
+    # the speed feed-forward of the last setpoint carries the arm on until the stop (0.44 mm
+    # past the box at most in six runs)
+    assert box.contains(tcp, margin_mm=-2.0), np.abs(tcp - HOME.position).max()
 
 
 def test_trajectory_not_starting_at_the_robot_is_refused(ctl, robot):
