@@ -328,6 +328,9 @@ class AbbRobot:
             if not fb.motors_on:
                 log_.abort(fb.t_host_s, "motors went off during the run")
                 return
+            if not self.guard.limits.contains(fb.pose.position):
+                log_.abort(fb.t_host_s, f"TCP at {fb.pose.position_mm} left the safety workspace")
+                return
             if t > traj.duration_s + _SETTLE_S:
                 return
             target = traj.position_at(min(max(t, 0.0), traj.duration_s))
