@@ -94,6 +94,7 @@ def main() -> None:
         f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs"
     )
 
+    torch.manual_seed(0)  # the same random weights in every run (coordinate diffs comparable)
     online = CoTracker3Online().eval()
     offline = CoTracker3Offline().eval()
     if args.weights_dir is not None:

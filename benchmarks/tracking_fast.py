@@ -10,7 +10,7 @@ inliers.
 
     .venv/bin/python benchmarks/tracking_fast.py [--seeds 1-8] [--control-seeds 1-3]
         [--phantoms tissue,print3d] [--stages xy,xyz] [--no-mask] [--stride N] [--grid N]
-        [--cache DIR]
+        [--cache DIR] [--per-axis]
 
 `--stride N` feeds only every N-th frame, as a live loop slower than the camera does (the image
 then moves N times as far between the frames the tracker sees). Frames are tracked as grey
@@ -157,8 +157,15 @@ def track(
         np.where(valid[:, None], tracked, np.nan), scene.truth_cam_mm[fed], scene.axes
     )
     err = float(np.nanmean(errors))  # frames without a position are counted separately
+    # per camera axis, as the paper's error but unsigned per axis; z < 0: nearer than the truth
+    diff = (tracked - tracked[0]) - (scene.truth_cam_mm[fed] - scene.truth_cam_mm[fed][0])
+    axis_mm = np.nanmean(np.abs(diff[valid]), axis=0)
     return {
         "error_mm": err,
+        "x_mm": float(axis_mm[0]),
+        "y_mm": float(axis_mm[1]),
+        "z_mm": float(axis_mm[2]),
+        "z_median_mm": float(np.nanmedian(diff[valid, 2])),
         "invalid": float(np.count_nonzero(~valid)),
         "some_lost": float(counter.frames_some_lost),
         "all_lost": float(counter.frames_all_lost),
@@ -190,6 +197,11 @@ def main() -> None:
     )
     ap.add_argument("--grid", type=int, default=3, help="query grid size (1 to 20)")
     ap.add_argument("--cache", type=Path, default=None, help="folder to keep rendered frames in")
+    ap.add_argument(
+        "--per-axis",
+        action="store_true",
+        help="also print the mean error per camera axis and the median signed depth error",
+    )
     args = ap.parse_args()
     window = None if args.no_mask else VirtualMask().window_px
     print(
@@ -213,6 +225,12 @@ def main() -> None:
                     f"{r['ms_per_pair']:.1f} ms/pair",
                     flush=True,
                 )
+                if args.per_axis:
+                    print(
+                        f"    per camera axis x / y / depth {r['x_mm']:.2f} / {r['y_mm']:.2f} / "
+                        f"{r['z_mm']:.2f} mm, depth median {r['z_median_mm']:+.2f} mm "
+                        "(negative: nearer than the truth)"
+                    )
     print("summary (mean / worst error over seeds):")
     for (phantom, stage, speed), errs in summary.items():
         e = np.array(errs)
