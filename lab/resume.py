@@ -40,7 +40,7 @@ def resume_state(
     redo: list[Path] = []
     if not runs_dir.is_dir():
         return ResumeState(done, redo)
-    for run_dir in sorted(p for p in runs_dir.iterdir()):
+    for run_dir in sorted(runs_dir.iterdir()):
         spec = planned.get(run_dir.name)
         if spec is None or not run_dir.is_dir():
             raise ConfigError(f"{run_dir}: not a run of this plan; cannot resume into this folder")
