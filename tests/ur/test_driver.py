@@ -237,15 +237,22 @@ def test_unreachable_controller_fails_fast_with_a_clear_error() -> None:
     assert time.monotonic() - t < 2.0
 
 
+def _follow_with_protective_stop_at(
+    robot: URRobot, mock: MockURController, after_s: float, seed: int
+) -> StreamLog:
+    """Follow a 3 s trajectory while the mock raises a protective stop `after_s` in."""
+    timer = threading.Timer(after_s, mock.protective_stop)
+    timer.start()
+    try:
+        return robot.follow(_trajectory(duration_s=3.0, seed=seed))
+    finally:
+        timer.join()
+
+
 def test_protective_stop_mid_run_aborts_and_leaves_the_arm_stopped(
     robot: URRobot, mock: MockURController
 ) -> None:
-    timer = threading.Timer(0.6, mock.protective_stop)
-    timer.start()
-    try:
-        run = robot.follow(_trajectory(duration_s=3.0, seed=2))
-    finally:
-        timer.join()
+    run = _follow_with_protective_stop_at(robot, mock, 0.6, seed=2)
     assert run.aborted
     assert "protective stop" in run.abort_reason
     assert [e.kind for e in run.events].count("abort") == 1
@@ -287,12 +294,9 @@ def test_a_protective_stop_is_named_even_when_the_feedback_shows_it_late(
 ) -> None:
     # The refused servoL came before a package with the stop bit: the run ended "refused servoL"
     robot._rcv = _StaleStatus(robot._rcv, lag=5)
-    timer = threading.Timer(0.4, mock.protective_stop)
-    timer.start()
     try:
-        run = robot.follow(_trajectory(duration_s=3.0, seed=7))
+        run = _follow_with_protective_stop_at(robot, mock, 0.4, seed=7)
     finally:
-        timer.join()
         robot._rcv = robot._rcv.inner
     assert run.aborted and "protective stop" in run.abort_reason, run.abort_reason
 
