@@ -34,7 +34,7 @@ def main() -> None:
         duration_s=args.seconds,
         centre_mm=HOME.position_mm,
     )
-    traj = generate_trajectory(spec, rate_hz=250.0)
+    traj = generate_trajectory(spec, rate_hz=args.rate)
     with MockURController(args.host, initial_pose=HOME) as mock:
         config = RobotConfig(host=args.host, rtde_frequency_hz=args.rate, feedback_timeout_s=0.5)
         t = time.monotonic()

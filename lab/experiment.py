@@ -33,7 +33,11 @@ from tracking.tracker3d import Tracker3D
 log = logging.getLogger(__name__)
 
 
-STREAM_RATE_HZ = 250.0
+# Paths are planned at the fastest stream rate of the supported arms (UR e-Series servoL, 500 Hz):
+# the ABB (250 Hz) and a CB3 (125 Hz) take every 2nd or 4th sample as it is, where a path
+# planned at 250 Hz and resampled at 500 Hz by straight lines would turn a corner at every
+# planned sample (an acceleration alternating between 0 and twice the planned one).
+STREAM_RATE_HZ = 500.0
 _TAIL_S = 0.3  # frames kept after the trajectory ends, so the last poses are seen
 
 

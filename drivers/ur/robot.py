@@ -666,6 +666,9 @@ class URRobot:
             trajectory.t_s, trajectory.position_mm, start.position, max_step_s=STREAM_MAX_STEP_S
         )
         path = trajectory.resample(self.rate_hz)
+        # what is streamed: resampled by straight lines, a path planned at a lower rate turns a
+        # corner at each of its samples within one control cycle
+        self.guard.check_path(path.t_s, path.position_mm, start.position)
         self._raise_if_not_ready()
         run = StreamLog(on_sample=on_sample)
         offset_mm = float(np.linalg.norm(path.position_mm[0] - start.position))

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers.safety import STREAM_MAX_STEP_S, MotionGuard
 from lab.experiment import PlanRejectedError, execute_run, planned_trajectories, run_plan
 from lab.mock_rig import MOCK_CAPTURE_LATENCY_S
 from lab.recording import RunReader
@@ -77,6 +78,20 @@ def test_plan_leaving_the_workspace_is_refused_before_any_motion(rig, tmp_path: 
     with pytest.raises(PlanRejectedError, match="leaves the workspace"):
         run_plan(tight_rig, _plan(), tmp_path)
     assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("rate_hz", [125.0, 250.0, 500.0])
+def test_planned_paths_keep_the_acceleration_limit_at_each_arms_stream_rate(
+    rig, rate_hz: float
+) -> None:
+    """Each driver resamples the planned path at its own rate (ABB 250 Hz, UR 500 or 125 Hz):
+    that must not add corners the plan did not have."""
+    plan = _plan(stages=["xy"], velocities_mm_s=[80.0], duration_s=3.0)
+    ((_, traj),) = planned_trajectories(plan, rig)
+    path = traj.resample(rate_hz)
+    MotionGuard(rig.config.safety).check_path(
+        path.t_s, path.position_mm, max_step_s=STREAM_MAX_STEP_S
+    )
 
 
 def test_camera_stage_axes_without_a_calibration_are_refused_before_any_motion(

@@ -211,6 +211,13 @@ def test_targets_outside_the_workspace_are_refused_before_motion(
     slow = HOME.position + np.outer(coarse, [5.0, 0.0, 0.0])
     with pytest.raises(SafetyViolation, match="sampled every 100 ms"):
         robot.follow(Trajectory(coarse, slow, np.ones(len(coarse), dtype=bool)))
+    # planned at half the stream rate with its turns at the acceleration limit: within it on its
+    # own samples, twice over it at each sample once streamed by straight lines at 250 Hz
+    spec = TrajectorySpec(stage="xy", speed_mm_s=80.0, duration_s=1.0, centre_mm=HOME.position_mm)
+    half_rate = generate_trajectory(spec, rate_hz=RATE_HZ / 2)
+    robot.guard.check_path(half_rate.t_s, half_rate.position_mm, HOME.position)
+    with pytest.raises(SafetyViolation, match="acceleration"):
+        robot.follow(half_rate)
     with pytest.raises(SafetyViolation, match="acceleration"):
         robot.move_to(HOME.with_position(HOME.position + 10.0), 50.0, LIMITS.max_accel_mm_s2 * 2)
     assert np.allclose(mock.actual_position_mm(), before, atol=1e-6)
