@@ -164,7 +164,7 @@ def recording_setup(
     it (lab.resume): the tracker really used (`auto` resolves by the weights at hand), its device
     and precision, the mask, the video codec, the frame rate and the camera-to-robot transform
     the session is evaluated with. Kept in the run's notes as `setup`."""
-    window = plan.mask.window_px if plan.mask.enabled else None
+    window = plan.mask.active_window_px
     return {
         "backend": backend_used,
         "tracking_device": rig.config.tracking.device,
@@ -192,7 +192,7 @@ def execute_run(
     start = rig.home.with_position(traj.position_mm[0])
     rig.robot.move_to(start, min(100.0, rig.config.safety.max_speed_mm_s))
     time.sleep(plan.settle_s)
-    window = plan.mask.window_px if plan.mask.enabled else None
+    window = plan.mask.active_window_px
     tracking_cfg = rig.config.tracking.model_copy(update={"backend": backend})
     config = rig.config.model_copy(update={"tracking": tracking_cfg})
     tracker, backends = _make_tracker(rig, backend)

@@ -234,7 +234,7 @@ def check_tracking(rig: Rig, backend: str, plan: ExperimentPlan, n_frames: int) 
     if rig.stereo_calibration is None:
         return [Check("tracking", "warn", f"{backends.reason}; not run: no stereo calibration")]
     tracker = Tracker3D(rig.geometry, backends.tracker, backends.matcher)
-    window = plan.mask.window_px if plan.mask.enabled else None
+    window = plan.mask.active_window_px
     try:
         rig.camera.discard_queued()
         first = mask_frame(rig.camera.read(timeout_s=2.0), window)

@@ -39,6 +39,11 @@ class VirtualMask(BaseModel):
             raise ValueError("window width and height must be positive")
         return v
 
+    @property
+    def active_window_px(self) -> tuple[int, int] | None:
+        """The window the images are masked to, None where the mask is off."""
+        return self.window_px if self.enabled else None
+
 
 class DensitySweep(BaseModel):
     """Query-grid sizes from 1x1 up to n x n at one velocity, each on `repetitions` trajectories
