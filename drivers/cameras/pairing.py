@@ -1,9 +1,16 @@
 """Pairing left and right frames by timestamp: a pure component shared by real and mock cameras.
 
-Each side's frames arrive in time order. After subtracting a learned constant right-minus-left
-offset, the two heads are paired when they lie within the tolerance (default half a frame
-period); otherwise the older head is dropped and counted. Drops inside one stream are inferred
-from timestamp gaps longer than 1.5 periods, and from sequence gaps where a source numbers frames.
+Each side's frames arrive in time order. After subtracting the right-minus-left offset, the two
+heads are paired when they lie within the tolerance (default half a frame period); otherwise the
+older head is dropped and counted. Drops inside one stream are inferred from timestamp gaps
+longer than 1.5 periods, and from sequence gaps where a source numbers frames.
+
+The offset is learned over the first pairs, then follows the median skew of the recent pairs, so
+that two free-running grabbers (tens of ppm apart: a frame period in some twenty minutes) keep
+pairing for hours. Where it has crept more than about half a period from the learned one, the
+nearer frame in time is the next one: the pairing slips a frame (one unpaired frame) and the offset
+goes back by a period. Creeping beyond `drift_limit_s` is logged and counted; only frames that
+find no partner at all end the capture.
 """
 
 from __future__ import annotations
@@ -21,6 +28,8 @@ from protocol.records import FrameMeta, StereoFrame
 log = logging.getLogger(__name__)
 
 Side = Literal["left", "right"]
+
+_WARN_EVERY_S = 300.0  # stream time between two warnings of a creeping skew
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,7 +57,11 @@ class PairingStats:
     seq_drops_left: int = 0
     seq_drops_right: int = 0
     consumer_drops: int = 0
-    offset_s: float = 0.0
+    offset_s: float = 0.0  # the offset subtracted before matching now
+    learned_offset_s: float = float("nan")  # learned over the first pairs
+    drift_s: float = 0.0  # how far the followed offset has moved from the learned one, slips undone
+    drift_warnings: int = 0  # times the offset crept beyond the warning level from the learned one
+    slips: int = 0  # times the pairing moved on by a frame to follow a drift of half a period
     skew_mean_s: float = float("nan")
     skew_std_s: float = float("nan")
     skew_p95_abs_s: float = float("nan")
@@ -114,7 +127,14 @@ class StereoPairer:
         max_consecutive_unpaired: int = 10,
         use_sequence: bool = True,
         drift_limit_s: float | None = None,
+        follow_pairs: int = 60,
+        max_drift_ppm: float = 5000.0,
     ) -> None:
+        """`drift_limit_s`: how far the followed offset may move from the learned one before a
+        warning (default half the tolerance); `follow_pairs`: the recent pairs whose median skew
+        the offset follows; `max_drift_ppm`: the fastest creep followed (crystals differ by tens
+        of ppm, 29.97 against 30 fps by 1000): a faster one is a jump or two frame rates, and
+        raises StereoDriftError."""
         if period_s <= 0:
             raise ValueError("period_s must be positive")
         self.period_s = period_s
@@ -128,14 +148,20 @@ class StereoPairer:
         self._stats = PairingStats()
         self._learned: list[float] = []
         self._skews = _SkewSummary()
-        self._drift_window = learn_pairs
-        self._recent: deque[float] = deque(maxlen=self._drift_window)
+        # skews of the recent pairs, plus a period for each slip: continuous across slips
+        self._recent: deque[float] = deque(maxlen=max(follow_pairs, 1))
+        self.max_drift_ppm = max_drift_ppm
+        self._centres: deque[tuple[float, float]] = deque(maxlen=max(follow_pairs, 1))
         self._offset_s = 0.0
+        self._learned_offset_s = float("nan") if learn_pairs > 0 else 0.0
+        self._slipped = 0  # net slips: + where right has crept later than left
+        self._beyond_warning = False
+        self._last_warned_s = float("-inf")
         self._consecutive_unpaired = 0
 
     @property
     def offset_s(self) -> float:
-        """The right-minus-left offset subtracted before matching."""
+        """The right-minus-left offset subtracted before matching (it follows the skew)."""
         return self._offset_s
 
     def push(self, side: Side, frame: SideFrame) -> list[StereoFrame]:
@@ -156,6 +182,9 @@ class StereoPairer:
         """A snapshot of the statistics."""
         s = PairingStats(**asdict(self._stats))
         s.offset_s = self._offset_s
+        s.learned_offset_s = self._learned_offset_s
+        if self._recent and not np.isnan(self._learned_offset_s):
+            s.drift_s = self._offset_s + self._slipped * self.period_s - self._learned_offset_s
         self._skews.fill(s)
         return s
 
@@ -207,8 +236,11 @@ class StereoPairer:
         if len(self._learned) < self.learn_pairs:
             self._learned.append(skew)
             self._offset_s = float(np.median(self._learned))
+            if len(self._learned) == self.learn_pairs:
+                self._learned_offset_s = self._offset_s
+                self._recent.extend(self._learned)
         else:
-            self._check_drift(skew)
+            self._follow(skew, lf.t_s)
         self._consecutive_unpaired = 0
         meta = FrameMeta(
             seq=self._stats.pairs,
@@ -220,17 +252,47 @@ class StereoPairer:
         self._stats.pairs += 1
         return StereoFrame(left=lf.image, right=rf.image, meta=meta)
 
-    def _check_drift(self, skew_s: float) -> None:
-        self._recent.append(skew_s - self._offset_s)
-        if len(self._recent) < self._drift_window:
-            return
-        moved = float(np.median(self._recent))
-        if abs(moved) > self.drift_limit_s:
-            raise StereoDriftError(
-                f"left/right skew moved {moved * 1e3:+.1f} ms from the learned offset "
-                f"{self._offset_s * 1e3:.1f} ms (limit {self.drift_limit_s * 1e3:.1f} ms): "
-                "left and right are not in step (sources not genlocked?)"
-            )
+    def _follow(self, skew_s: float, t_s: float) -> None:
+        """Move the offset to the median skew of the recent pairs; slip a frame where that has
+        crept more than 0.6 period from the learned offset (0.1 period of hysteresis)."""
+        period, learned = self.period_s, self._learned_offset_s
+        self._recent.append(skew_s + self._slipped * period)
+        centre = float(np.median(self._recent))
+        self._check_rate(centre, t_s)
+        slip_note = ""
+        if abs(centre - self._slipped * period - learned) > 0.6 * period:
+            slipped = round((centre - learned) / period)
+            self._stats.slips += abs(slipped - self._slipped)
+            self._slipped = slipped
+            slip_note = f"; the pairing slipped a frame ({self._stats.slips} so far)"
+        self._offset_s = centre - self._slipped * period
+        residual = abs(self._offset_s - learned)
+        if residual > self.drift_limit_s and not self._beyond_warning:
+            self._beyond_warning = True
+            self._stats.drift_warnings += 1
+        elif residual < 0.8 * self.drift_limit_s:
+            self._beyond_warning = False
+        if (self._beyond_warning or slip_note) and t_s - self._last_warned_s >= _WARN_EVERY_S:
+            self._last_warned_s = t_s
+            log.warning(
+                "left/right skew has crept %+.1f ms from the learned offset %.1f ms (warning "
+                "level %.1f ms)%s: the two sources are not genlocked, and pairs slip a frame "
+                "each time it reaches about half a period",
+                (centre - learned) * 1e3, learned * 1e3, self.drift_limit_s * 1e3, slip_note,
+            )  # fmt: skip
+
+    def _check_rate(self, centre_s: float, t_s: float) -> None:
+        """Raise where the followed offset moved faster than `max_drift_ppm` over the window."""
+        if len(self._centres) == self._centres.maxlen:
+            t0_s, centre0_s = self._centres[0]
+            if t_s > t0_s and abs(centre_s - centre0_s) > self.max_drift_ppm * 1e-6 * (t_s - t0_s):
+                raise StereoDriftError(
+                    f"left/right skew moved {(centre_s - centre0_s) * 1e3:+.1f} ms in "
+                    f"{t_s - t0_s:.1f} s (more than {self.max_drift_ppm:g} ppm, faster than "
+                    "clocks drift): left and right are not in step (two frame rates, or one "
+                    "eye's timestamps jumped?)"
+                )
+        self._centres.append((t_s, centre_s))
 
     def _unpaired(self, side: Side, counts_as_drift: bool = True) -> None:
         if side == "left":
@@ -245,5 +307,5 @@ class StereoPairer:
             raise StereoDriftError(
                 f"{self._consecutive_unpaired} frames in a row found no partner within "
                 f"{self.tolerance_s * 1e3:.1f} ms (last left t={left.last_t_s}, right t={right.last_t_s}, "
-                f"learned offset {self._offset_s * 1e3:.1f} ms): left and right are not in step"
+                f"offset {self._offset_s * 1e3:.1f} ms): left and right are not in step"
             )
