@@ -62,6 +62,12 @@ class PairingStats:
     drift_s: float = 0.0  # how far the followed offset has moved from the learned one, slips undone
     drift_warnings: int = 0  # times the offset crept beyond the warning level from the learned one
     slips: int = 0  # times the pairing moved on by a frame to follow a drift of half a period
+    # set by a camera that knows them (else 0): frames stamped on arrival, since the driver's
+    # clock is not this host's monotonic one; stale frames (dequeued over 1 s after capture)
+    receive_stamped_left: int = 0
+    receive_stamped_right: int = 0
+    stale_left: int = 0
+    stale_right: int = 0
     skew_mean_s: float = float("nan")
     skew_std_s: float = float("nan")
     skew_p95_abs_s: float = float("nan")

@@ -1,8 +1,10 @@
 """Stereo capture from V4L2 grabbers through OpenCV's CAP_V4L2 backend.
 
 One capture thread per device drains its queue as fast as frames come. Each frame is stamped
-with the driver's buffer timestamp (CAP_PROP_POS_MSEC, CLOCK_MONOTONIC for uvcvideo) when it is
-plausible, else with the receive time. OpenCV hides V4L2 sequence numbers and the error flag, so
+with the driver's buffer timestamp (CAP_PROP_POS_MSEC, CLOCK_MONOTONIC for uvcvideo) where the
+first frames show that it is on this host's monotonic clock, else with the receive time: the clock
+is decided once, so that a frame the driver kept through a stall of the thread keeps its buffer
+time (it is counted as stale) instead of being stamped on arrival, late. OpenCV hides V4L2 sequence numbers and the error flag, so
 drops are inferred from timestamp gaps (see pairing.py). Any other OpenCV source (a video file,
 with `api=cv2.CAP_ANY` and `pace=True`) goes through the same path, which is how it is tested; a
 paced source is stamped with the time its frame was due on a schedule that the camera's grabbers
@@ -21,6 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
+import numpy as np
 
 from drivers.cameras.errors import (
     CameraError,
@@ -36,6 +39,7 @@ from protocol.rig import CameraConfig
 log = logging.getLogger(__name__)
 
 _MAX_PLAUSIBLE_LATENCY_S = 1.0
+_CLOCK_FRAMES = 5  # the first frames, whose buffer times decide the clock a device's frames get
 _FAILURES_BEFORE_LOST = 10
 _STOP_WAIT_S = 5.0
 
@@ -117,7 +121,11 @@ class OpenCVGrabber:
         self.ended = False
         self.frames = 0
         self.receive_stamped = 0
+        self.stale_frames = 0  # buffer times over `_MAX_PLAUSIBLE_LATENCY_S` old when dequeued
         self._last_stamp_s = float("-inf")
+        # a V4L2 device's clock is decided on its first frames, which wait here meanwhile
+        self._driver_clock: bool | None = None
+        self._first: list[tuple[float, float, SideFrame]] = []
         self._thread = threading.Thread(
             target=self._run, name=f"grab:{settings.device}", daemon=True
         )
@@ -140,29 +148,59 @@ class OpenCVGrabber:
                 _STOP_WAIT_S,
             )
 
-    def _stamp(self, t_receive_s: float, t_due_s: float) -> float:
-        """The frame's time: a paced source's due time, the buffer's if plausible, else the
-        receive time; never decreasing."""
-        t_s, from_driver = t_receive_s, False
+    def _stamped(self, image: np.ndarray, t_receive_s: float, t_due_s: float) -> list[SideFrame]:
+        """The frames ready to hand on, stamped: a paced source's with its due time, a V4L2
+        device's with its buffer time or (where that is on another clock) the receive time; a
+        V4L2 device's first `_CLOCK_FRAMES` wait until they have decided which."""
+        seq = self.frames
         if self.settings.pace:
-            t_s, from_driver = t_due_s, True
-        elif self.settings.api == cv2.CAP_V4L2:
-            t_driver_s = self._cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
-            if 0.0 <= t_receive_s - t_driver_s < _MAX_PLAUSIBLE_LATENCY_S:
-                t_s, from_driver = t_driver_s, True
-        if not from_driver:
-            self.receive_stamped += 1  # zero, realtime clock or another time base: not comparable
-            if self.frames == 0 and self.settings.api == cv2.CAP_V4L2 and not self.settings.pace:
+            return [self._frame(t_due_s, seq, image, t_receive_s)]
+        if self.settings.api != cv2.CAP_V4L2:
+            self.receive_stamped += 1
+            return [self._frame(t_receive_s, seq, image, t_receive_s)]
+        t_driver_s = self._cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+        if self._driver_clock is None:
+            self._first.append((t_driver_s, t_receive_s, SideFrame(0.0, seq, image, t_receive_s)))
+            if len(self._first) < _CLOCK_FRAMES:
+                return []
+            self._decide_clock()
+            first, self._first = self._first, []
+            return [self._driver_or_receive(t_d, t_r, f.seq, f.image) for t_d, t_r, f in first]
+        return [self._driver_or_receive(t_driver_s, t_receive_s, seq, image)]
+
+    def _decide_clock(self) -> None:
+        """Buffer times on this host's monotonic clock: their median lag behind the dequeue is
+        a plausible latency (zero, the realtime clock or another time base is not)."""
+        lags_s = [t_r - t_d for t_d, t_r, _ in self._first]
+        self._driver_clock = bool(0.0 <= float(np.median(lags_s)) < _MAX_PLAUSIBLE_LATENCY_S)
+        if not self._driver_clock:
+            log.warning(
+                "%s: the driver's buffer time (%.3f s) is not on this host's monotonic clock "
+                "(or lags by over %.0f s); frames are stamped on arrival, late by the transfer "
+                "and less even",
+                self.settings.device, self._first[0][0], _MAX_PLAUSIBLE_LATENCY_S,
+            )  # fmt: skip
+
+    def _driver_or_receive(
+        self, t_driver_s: float, t_receive_s: float, seq: int, image: np.ndarray
+    ) -> SideFrame:
+        if not self._driver_clock:
+            self.receive_stamped += 1
+            return self._frame(t_receive_s, seq, image, t_receive_s)
+        if t_receive_s - t_driver_s >= _MAX_PLAUSIBLE_LATENCY_S:
+            self.stale_frames += 1  # kept by the driver while this thread was held up
+            if self.stale_frames == 1:
                 log.warning(
-                    "%s: the driver's buffer time (%.3f s) is not on this host's monotonic clock "
-                    "(or lags by over %.0f s); frames are stamped on arrival, late by the transfer "
-                    "and less even",
-                    self.settings.device, self._cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0,
-                    _MAX_PLAUSIBLE_LATENCY_S,
+                    "%s: frame %d was dequeued %.2f s after its buffer time (the capture thread "
+                    "was held up); it keeps its buffer time, and stale frames are counted",
+                    self.settings.device, seq, t_receive_s - t_driver_s,
                 )  # fmt: skip
-        # a receive-stamped stale frame is later than the buffer time of the fresh one after it
+        return self._frame(t_driver_s, seq, image, t_receive_s)
+
+    def _frame(self, t_s: float, seq: int, image: np.ndarray, t_receive_s: float) -> SideFrame:
+        """A frame stamped `t_s`, or the last stamp where that went backwards."""
         self._last_stamp_s = max(t_s, self._last_stamp_s)
-        return self._last_stamp_s
+        return SideFrame(self._last_stamp_s, seq, image, t_receive_s)
 
     def _run(self) -> None:
         period = 1.0 / self.settings.fps
@@ -202,9 +240,10 @@ class OpenCVGrabber:
                         f"although the device reported {self.settings.width}x"
                         f"{self.settings.height} (check v4l2-ctl --list-formats-ext)"
                     )
-                t_s = self._stamp(t_receive, t0 + self.frames * period)
-                self._on_frame(SideFrame(t_s, self.frames, image, t_receive))
+                ready = self._stamped(image, t_receive, t0 + self.frames * period)
                 self.frames += 1
+                for frame in ready:
+                    self._on_frame(frame)
         except BaseException as err:  # handed to the reader thread, which raises it
             self.error = err
             log.error("%s: capture thread stopped: %s", self.settings.device, err)
@@ -323,11 +362,18 @@ class V4L2StereoCamera:
                 return
 
     def stats(self) -> PairingStats:
-        """Pairing statistics (in side-by-side mode both eyes show the device's drops), and
-        the pairs lost because the reader fell behind."""
+        """Pairing statistics (in side-by-side mode both eyes show the device's drops), the
+        pairs lost because the reader fell behind, and per eye the frames stamped on arrival
+        and the stale ones."""
         with self._lock:
             s = self._pairer.stats()
         s.consumer_drops = self.consumer_drops
+        left, right = self._grabbers[0], self._grabbers[-1]
+        s.receive_stamped_left, s.receive_stamped_right = (
+            left.receive_stamped,
+            right.receive_stamped,
+        )
+        s.stale_left, s.stale_right = left.stale_frames, right.stale_frames
         return s
 
     def close(self) -> None:

@@ -175,24 +175,81 @@ class ScriptedCapture:
         pass
 
 
-def test_stamps_stay_in_order_when_stale_frames_fall_back_to_receive_time(monkeypatch):
-    # Frames queued during a 1.5 s stall get the receive time (their buffer time is implausible);
-    # the next, fresh frame's buffer time is earlier than that, and the pairer's "timestamps went
-    # backwards" then ended the capture.
+class StallCapture(ScriptedCapture):
+    """A 30 fps V4L2 device on the host's monotonic clock whose reader is held up once for
+    `stall_s` before frame `stall_at`: the driver kept the `buffers` frames captured first
+    (their buffer times are old when dequeued) and dropped the rest."""
+
+    def __init__(self, frames: int, stall_at: int, stall_s: float, buffers: int = 4) -> None:
+        super().__init__([])
+        self.left, self.stall_at, self.stall_s, self.buffers = frames, stall_at, stall_s, buffers
+        self.k = 0
+        self.t0 = float("nan")
+        self.stamps_s: list[float] = []
+
+    def grab(self) -> bool:
+        if self.left == 0:
+            time.sleep(0.01)
+            return False
+        if self.k == 0:
+            self.t0 = time.monotonic()
+        if self.k == self.stall_at:
+            time.sleep(self.stall_s)
+        elif self.k > self.stall_at + self.buffers - 1 and self.stall_at >= 0:
+            # frames captured during the stall, beyond the kept buffers, were dropped
+            self.k = max(self.k, int((time.monotonic() - self.t0) * 30))
+        t_s = self.t0 + self.k / 30
+        time.sleep(max(t_s + 0.005 - time.monotonic(), 0.0))  # due, then 5 ms to dequeue
+        self.t_driver_ms = t_s * 1000.0
+        self.stamps_s.append(t_s)
+        self.k += 1
+        self.left -= 1
+        return True
+
+
+def test_frames_kept_through_a_stall_keep_their_buffer_time(monkeypatch):
+    # The clock was chosen frame by frame: a frame the driver kept while the capture thread
+    # was held up 1.5 s (its buffer time right, but over 1 s old when dequeued) was stamped
+    # with its receive time, 1.4-1.5 s late. The clock is now decided on the first frames;
+    # such a frame keeps its buffer time and is counted as stale.
     from drivers.cameras import v4l2
 
-    monkeypatch.setattr(v4l2, "open_capture", lambda settings: ScriptedCapture([0.03, 1.5, 0.03]))
+    capture = StallCapture(frames=12, stall_at=6, stall_s=1.5)
+    monkeypatch.setattr(v4l2, "open_capture", lambda settings: capture)
     stamps: list[float] = []
     grabber = v4l2.OpenCVGrabber(
         v4l2.GrabberSettings("/dev/video-x", W, H, "YUYV", 30), lambda f: stamps.append(f.t_s)
     )
     grabber.start()
     deadline = time.monotonic() + 5.0
-    while len(stamps) < 3 and time.monotonic() < deadline:
+    while len(stamps) < 12 and time.monotonic() < deadline:
         time.sleep(0.01)
     grabber.stop()
-    assert len(stamps) == 3 and grabber.receive_stamped == 1
+    np.testing.assert_allclose(stamps, capture.stamps_s, rtol=0, atol=1e-9)  # buffer times
+    assert grabber.receive_stamped == 0 and grabber.stale_frames >= 1
     assert stamps == sorted(stamps)
+
+
+def test_a_camera_says_per_eye_how_many_frames_were_stale_or_stamped_on_arrival(monkeypatch):
+    from drivers.cameras import v4l2
+
+    captures = {"/dev/video-l": StallCapture(12, 6, 1.2), "/dev/video-r": StallCapture(12, -1, 0)}
+    monkeypatch.setattr(v4l2, "open_capture", lambda settings: captures[settings.device])
+    cfg = CameraConfig(
+        left_device="/dev/video-l", right_device="/dev/video-r",
+        width=W, height=H, fps=30, fourcc="YUYV",
+    )  # fmt: skip
+    cam = V4L2StereoCamera(cfg)
+    try:
+        deadline = time.monotonic() + 5.0
+        while captures["/dev/video-l"].left and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.05)
+        stats = cam.stats()
+    finally:
+        cam.close()
+    assert stats.stale_left >= 1 and stats.stale_right == 0
+    assert stats.receive_stamped_left == stats.receive_stamped_right == 0
 
 
 class UndecodableCapture(ScriptedCapture):
@@ -314,7 +371,7 @@ def test_a_device_whose_buffer_times_are_on_another_clock_is_said_to_be(monkeypa
         def get(self, prop: int) -> float:
             return time.time() * 1000.0
 
-    monkeypatch.setattr(v4l2, "open_capture", lambda settings: WallClock([0.01] * 3))
+    monkeypatch.setattr(v4l2, "open_capture", lambda settings: WallClock([0.01] * 8))
     stamps: list[float] = []
     grabber = v4l2.OpenCVGrabber(
         v4l2.GrabberSettings("/dev/video-x", W, H, "YUYV", 30), lambda f: stamps.append(f.t_s)
@@ -322,9 +379,9 @@ def test_a_device_whose_buffer_times_are_on_another_clock_is_said_to_be(monkeypa
     with caplog.at_level(logging.WARNING, logger="drivers.cameras.v4l2"):
         grabber.start()
         deadline = time.monotonic() + 2.0
-        while len(stamps) < 3 and time.monotonic() < deadline:
+        while len(stamps) < 8 and time.monotonic() < deadline:
             time.sleep(0.01)
         grabber.stop()
-    assert grabber.receive_stamped == 3
+    assert grabber.receive_stamped == 8
     warnings = [r for r in caplog.records if "not on this host's monotonic clock" in r.message]
-    assert len(warnings) == 1  # once, at the first frame
+    assert len(warnings) == 1  # once, when the first frames have decided
