@@ -117,8 +117,20 @@ class _SkewSummary:
 @dataclass(slots=True)
 class _SideState:
     queue: deque[SideFrame] = field(default_factory=deque)
+    # the time of the frame before each queued one in this eye's stream (-inf: none)
+    prev_t_s: deque[float] = field(default_factory=deque)
     last_t_s: float | None = None
     last_seq: int | None = None
+    evicted_t_s: float = float("-inf")  # the newest frame the full queue let go
+    since_pair: int = 0  # frames pushed since the last pair
+
+    def append(self, frame: SideFrame) -> None:
+        self.prev_t_s.append(float("-inf") if self.last_t_s is None else self.last_t_s)
+        self.queue.append(frame)
+
+    def popleft(self) -> SideFrame:
+        self.prev_t_s.popleft()
+        return self.queue.popleft()
 
 
 class StereoPairer:
@@ -175,12 +187,15 @@ class StereoPairer:
         state = self._sides[side]
         if state.last_t_s is not None and frame.t_s < state.last_t_s:
             raise ValueError(f"{side} timestamps went backwards ({frame.t_s} < {state.last_t_s})")
+        state.append(frame)  # before `_count_gaps` moves `last_t_s` on
+        state.since_pair += 1
         self._count_gaps(side, state, frame)
-        state.queue.append(frame)
         pairs = self._match()
+        self._check_both_delivering()
         for name, other in self._sides.items():
             while len(other.queue) > self.max_queue:
-                other.queue.popleft()  # the other eye is silent: not a drift, just a drop
+                # the other eye is silent: not a drift, just a drop
+                other.evicted_t_s = other.popleft().t_s
                 self._unpaired(name, counts_as_drift=False)
         return pairs
 
@@ -213,28 +228,53 @@ class StereoPairer:
         state.last_seq = frame.seq
 
     def _match(self) -> list[StereoFrame]:
-        left, right = self._sides["left"].queue, self._sides["right"].queue
+        ls, rs = self._sides["left"], self._sides["right"]
+        left, right, off = ls.queue, rs.queue, self._offset_s
         out: list[StereoFrame] = []
         while left and right:
-            lt, rt = left[0].t_s, right[0].t_s - self._offset_s
+            lt, rt = left[0].t_s, right[0].t_s - off
             dt = rt - lt
             if abs(dt) <= self.tolerance_s:
                 if dt > 0 and len(left) > 1 and abs(rt - left[1].t_s) < abs(dt):
-                    left.popleft()
+                    ls.popleft()
                     self._unpaired("left")
                     continue
-                if dt < 0 and len(right) > 1 and abs(right[1].t_s - self._offset_s - lt) < abs(dt):
-                    right.popleft()
+                if dt < 0 and len(right) > 1 and abs(right[1].t_s - off - lt) < abs(dt):
+                    rs.popleft()
                     self._unpaired("right")
                     continue
-                out.append(self._emit(left.popleft(), right.popleft()))
-            elif dt > 0:
-                left.popleft()
-                self._unpaired("left")
+                out.append(self._emit(ls.popleft(), rs.popleft()))
+                off = self._offset_s
+            elif dt > 0:  # the other eye's head is later: was there a frame near this one?
+                ls.popleft()
+                self._unpaired("left", self._had_partner(lt, rs.prev_t_s[0] - off, rs, -off))
             else:
-                right.popleft()
-                self._unpaired("right")
+                rs.popleft()
+                self._unpaired("right", self._had_partner(rt, ls.prev_t_s[0], ls, 0.0))
         return out
+
+    def _check_both_delivering(self) -> None:
+        """Raise where both eyes delivered frames and none paired: each more than fill a queue
+        and run `max_consecutive_unpaired` on (one eye coming back from a stall pairs after
+        its few kept frames; the other's frames meanwhile do not count)."""
+        left, right = self._sides["left"], self._sides["right"]
+        limit = self.max_queue + self.max_consecutive_unpaired
+        if left.since_pair > limit and right.since_pair > limit:
+            raise StereoDriftError(
+                f"no pair in the last {left.since_pair} left and {right.since_pair} right frames "
+                f"(last left t={left.last_t_s}, right t={right.last_t_s}, offset "
+                f"{self._offset_s * 1e3:.1f} ms): left and right are not in step (their "
+                "timestamps on different clocks?)"
+            )
+
+    def _had_partner(self, t_s: float, other_prev_s: float, other: _SideState, to_s: float) -> bool:
+        """Whether the other eye had a frame near `t_s` (times on the left clock; `to_s` maps
+        the other eye's): not where its frames before the head that is later left a gap there
+        (it dropped them, or it had not started), nor where the full queue let them go (it was
+        held up). Only frames that had a partner to miss count towards StereoDriftError."""
+        if other_prev_s < t_s - self.tolerance_s:
+            return False
+        return t_s > other.evicted_t_s + to_s + self.tolerance_s
 
     def _emit(self, lf: SideFrame, rf: SideFrame) -> StereoFrame:
         skew = rf.t_s - lf.t_s
@@ -248,6 +288,7 @@ class StereoPairer:
         else:
             self._follow(skew, lf.t_s)
         self._consecutive_unpaired = 0
+        self._sides["left"].since_pair = self._sides["right"].since_pair = 0
         meta = FrameMeta(
             seq=self._stats.pairs,
             t_left_s=lf.t_s,

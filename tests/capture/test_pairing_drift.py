@@ -78,3 +78,39 @@ def test_a_skew_that_jumps_is_no_drift_and_ends_the_capture(jump_periods: float)
     right = t + np.where(np.arange(200) < 100, 0.004, 0.004 + jump_periods * P)
     with pytest.raises(StereoDriftError, match="not in step"):
         feed(StereoPairer(P), t, right)
+
+
+@pytest.mark.parametrize("stalled", ["left", "right"])
+def test_an_eye_whose_thread_stalls_comes_back_without_a_drift_error(stalled: str):
+    # One eye's capture thread is held up 0.5 s: the driver keeps the 4 frames captured first
+    # and drops the rest; the other eye's queue overflows meanwhile. Back, the stalled eye's
+    # kept frames are older than the other's queue, and its fresh frames newer than the
+    # other's queued heads: those were counted as drift, and 11 in a row ended the capture
+    # ("10 frames in a row found no partner ... not in step"). Their partners were dropped.
+    n, stall_at, stall_s, buffers = 600, 300, 0.5, 4
+    stamps = {"left": np.arange(n) * P, "right": 0.004 + np.arange(n) * P}
+    arrivals = []
+    for side, t in stamps.items():
+        for k, t_s in enumerate(t):
+            arrive_s = t_s + 0.005
+            if side == stalled and stall_at <= k and t_s < stall_at * P + stall_s:
+                if k >= stall_at + buffers:
+                    continue  # captured during the stall, no buffer free: dropped
+                arrive_s = stall_at * P + stall_s  # dequeued when the thread is back
+            arrivals.append((arrive_s, side, k, float(t_s)))
+    s = StereoPairer(P)
+    pairs = []
+    for _, side, k, t_s in sorted(arrivals):
+        pairs += s.push(side, SideFrame(t_s, k, IMG))  # type: ignore[arg-type]
+    assert all(p.meta.left_seq == p.meta.right_seq for p in pairs)
+    dropped = round(stall_s / P) - buffers
+    assert len(pairs) >= n - dropped - 8 - 1  # the other eye's overflowed queue
+    stats = s.stats()
+    assert getattr(stats, f"gap_drops_{stalled}") == dropped
+
+
+def test_eyes_that_both_deliver_and_never_pair_end_the_capture():
+    # one eye stamped on another clock: its frames are never near the other's
+    t = np.arange(100) * P
+    with pytest.raises(StereoDriftError, match=r"no pair in the last \d+ left and 19 right"):
+        feed(StereoPairer(P), t, t + 100.0)
