@@ -11,7 +11,8 @@ from protocol.pose import Pose
 
 @dataclass(frozen=True, slots=True)
 class RobotSample:
-    """One robot feedback sample: host-monotonic arrival time, the controller's own clock, TCP pose."""
+    """One robot feedback sample: host-monotonic arrival time, the controller's own clock (s,
+    its own epoch; the evaluation maps it onto the host clock), TCP pose."""
 
     t_host_s: float
     t_robot_s: float

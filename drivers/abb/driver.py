@@ -415,7 +415,7 @@ class AbbRobot:
         while True:
             t = clock.at(fb.t_host_s)
             log_.feedback(
-                RobotSample(fb.t_host_s, fb.t_robot_s, fb.pose, fb.seq),
+                RobotSample(fb.t_host_s, fb.t_device_s, fb.pose, fb.seq),
                 fb.t_host_s - fb.t_robot_s,
                 skipped=egm.stale - stale,
             )

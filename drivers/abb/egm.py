@@ -33,6 +33,7 @@ class EgmFeedback:
 
     t_host_s: float
     t_robot_s: float  # robot clock (header.tm, unwrapped) mapped onto the host clock
+    t_device_s: float  # robot clock (header.tm, unwrapped), s since the controller's epoch
     seq: int
     pose: Pose
     joints_deg: tuple[float, ...]
@@ -165,6 +166,7 @@ class EgmClient:
         return EgmFeedback(
             t_host_s=t_host,
             t_robot_s=self.clock.update(t_host, t_robot),
+            t_device_s=t_robot,
             seq=int(msg.header.seqno),
             pose=pose,
             joints_deg=tuple(fb.joints.joints),

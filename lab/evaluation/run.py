@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lab.evaluation.clock import device_times_on_host
 from protocol.plan import RunSpec
 from protocol.records import RobotSample, TrackSample
 from protocol.trajectory import STAGE_AXES, Rotation, Stage, as_rotation
@@ -71,14 +72,19 @@ class RunData:
     def from_samples(
         cls, meta: RunMeta, tracks: Sequence[TrackSample], robot: Sequence[RobotSample]
     ) -> RunData:
-        """Build from the live records: TrackSample.t_s and RobotSample.t_host_s share the host clock."""
+        """Build from the live records: TrackSample.t_s is on the host clock, and so is each
+        RobotSample's controller time once mapped onto it (lab.evaluation.clock)."""
         robot = sorted(robot, key=lambda s: s.t_host_s)
+        truth_t_s = device_times_on_host(
+            np.array([s.t_host_s for s in robot], dtype=float),
+            np.array([s.t_robot_s for s in robot], dtype=float),
+        )
         return cls(
             meta,
             np.array([s.t_s for s in tracks], dtype=float),
             np.array([s.position_mm for s in tracks], dtype=float).reshape(-1, 3),
             np.array([s.valid for s in tracks], dtype=bool),
-            np.array([s.t_host_s for s in robot], dtype=float),
+            truth_t_s,
             np.array([s.pose.position_mm for s in robot], dtype=float).reshape(-1, 3),
         )
 
