@@ -180,6 +180,7 @@ class SyncEvent:
     source: str
     value: int
     t_receive_s: float
+    epoch: int = 0  # the box's boot, as `SyncBox.epoch` counts them: its clock is that boot's
 
 
 @dataclass(slots=True)
@@ -257,6 +258,12 @@ class SyncBox:
                 target=self._keep_clock, name=f"syncbox-clock:{port}", daemon=True
             )
             self._keeper.start()
+
+    @property
+    def epoch(self) -> int:
+        """+1 each time the box's clock restarted (a reconnect, a reset): `clock` maps the box
+        times of the events of the current epoch only."""
+        return self._box_epoch
 
     @property
     def connected(self) -> bool:
@@ -416,9 +423,8 @@ class SyncBox:
                 self.stats.lost_messages += b - self._box_seq - 1
             self._box_seq = b
             if msg.kind == "EVT" and self.clock.ready:
-                self.events.put(
-                    SyncEvent(b, t_us, self.clock.to_host(t_us), source, value, t_receive_s)
-                )
+                t_host_s, epoch = self.clock.to_host(t_us), self._box_epoch
+                self.events.put(SyncEvent(b, t_us, t_host_s, source, value, t_receive_s, epoch))
         elif msg.kind in ("VER", "PONG", "OK", "ERR"):
             h = int(msg.fields[0])
             if msg.kind == "PONG":

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from drivers.cameras.interface import StereoCamera
-from drivers.sync import SyncBox, SyncBoxError
+from drivers.sync import SyncBox, SyncBoxError, SyncEvent
 from lab.latency import led_latency
 from lab.progress import Progress
 from protocol.io import atomic_write_text
@@ -149,7 +149,7 @@ def measure_led_latency(
     estimate = led_latency(
         np.array(times),
         brightness,
-        np.array([e.t_host_s for e in edges]),
+        _on_final_clock(sync, edges),
         np.array([e.value for e in edges]),
     )
     return LedLatencyResult(
@@ -163,6 +163,17 @@ def measure_led_latency(
         duration_s=pattern_s,
         slot_ms=slot_ms,
         at_scan_edge=int(np.argmax(estimate.scores)) in (0, len(estimate.scores) - 1),
+    )
+
+
+def _on_final_clock(sync: SyncBox, edges: list[SyncEvent]) -> np.ndarray:
+    """Host times of the edges' box times on the clock fit made after the pattern: each event
+    was mapped with the fit there was when its line came, in the first seconds after connect
+    an offset only (a box clock 0.5 % fast: 15 ms off after 3 s). An event of an earlier boot
+    of the box keeps its mapping (the current fit is of another clock)."""
+    epoch = sync.epoch
+    return np.array(
+        [sync.clock.to_host(e.t_box_us) if e.epoch == epoch else e.t_host_s for e in edges]
     )
 
 

@@ -140,16 +140,41 @@ def test_on_a_real_rig_the_check_opens_cameras_and_sync_box_only(
     assert json.loads(out.read_text())["latency_s"] == 0.0412
 
 
+class _BoxClock:
+    """The final fit of a box clock `drift_ppm` fast: box microseconds to host seconds."""
+
+    def __init__(self, drift_ppm: float = 0.0) -> None:
+        self.rate = 1 + drift_ppm * 1e-6
+
+    def box_us(self, t_host_s: float) -> int:
+        return round(t_host_s * self.rate * 1e6)
+
+    def to_host(self, t_box_us: float) -> float:
+        return t_box_us * 1e-6 / self.rate
+
+
 class _FlashingScope:
     """A camera whose left image holds an LED flashing as `_flashes` gives it, and a sync box
-    that reports the pattern's edges; the check's clock runs with the frames."""
+    that reports the pattern's edges; the check's clock runs with the frames. `mapped_late`:
+    the error of each edge's host time as it came (the fit of that moment), a function of the
+    edge's time."""
 
-    def __init__(self, latency_s: float, monkeypatch: pytest.MonkeyPatch) -> None:
+    def __init__(
+        self,
+        latency_s: float,
+        monkeypatch: pytest.MonkeyPatch,
+        drift_ppm: float = 0.0,
+        mapped_late=lambda t: 0.0,
+    ) -> None:
         import lab.led_check
 
         self.t_frames, self.brightness, t_edges, levels = _flashes(latency_s, 0.008, 12.0)
-        self.edges = [SyncEvent(k, 0, float(t), "LED", int(v), float(t)) for k, (t, v) in
-                      enumerate(zip(t_edges, levels, strict=True))]  # fmt: skip
+        self.clock = _BoxClock(drift_ppm)
+        self.epoch = 0
+        self.edges = [
+            SyncEvent(k, self.clock.box_us(t), t + mapped_late(t), "LED", int(v), float(t))
+            for k, (t, v) in enumerate(zip(t_edges, levels, strict=True))
+        ]
         self.events: queue.Queue = queue.Queue()
         self.k = 0
         self.fps = 30.0
@@ -223,3 +248,17 @@ def test_latency_warns_of_a_loose_fit_even_where_its_best_lag_is_at_the_scan_edg
     given = [line for line in err.splitlines() if line.startswith("warning:")]
     assert len(given) == len(warnings)
     assert all(w in line for w, line in zip(warnings, given, strict=True))
+
+
+def test_edges_are_mapped_with_the_clock_fit_made_after_the_pattern(monkeypatch) -> None:
+    # Each edge was mapped to host time with the fit there was when its line came: in the
+    # first seconds after connect an offset only, so with a box clock 0.5 % fast the first
+    # 2.5 s of edges came up to 15 ms late; over a 4 s pattern the latency was 4.2 ms short.
+    # The final fit (drift included) maps them anew.
+    def offset_only_fit(t_s: float) -> float:
+        return 0.005 * (t_s + 0.5) if t_s < 2.5 else 0.0  # connected 0.5 s before
+
+    scope = _FlashingScope(0.06, monkeypatch, drift_ppm=5000.0, mapped_late=offset_only_fit)
+    result = measure_led_latency(scope, scope, duration_s=4.0)  # type: ignore[arg-type]
+    assert abs(result.latency_s - 0.06) < 0.001, result.latency_s  # before: 4.2 ms off
+    assert result.score > 0.99
