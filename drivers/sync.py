@@ -29,6 +29,7 @@ clock fit and is re-armed the same way.
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -40,6 +41,7 @@ import serial
 log = logging.getLogger(__name__)
 
 MAX_LINE = 96
+SILENT_S = 3.0  # a box not heard for longer (1 Hz heartbeats, PONGs) is marked not heard
 
 
 class SyncBoxError(RuntimeError):
@@ -193,6 +195,7 @@ class SyncStats:
     reconnects: int = 0
     resets: int = 0  # the box rebooted with its port still open (READY, or its numbering restarted)
     late_replies: int = 0  # replies that came after their request had timed out (dropped)
+    silences: int = 0  # times the box, connected, was not heard for over SILENT_S
     gaps: list[tuple[float, float]] = field(default_factory=list)
 
 
@@ -240,6 +243,8 @@ class SyncBox:
         self._connected = threading.Event()
         self._armed = False
         self.last_heard_s = float("nan")
+        self._opened_s = float("-inf")
+        self._silent = False  # the keeper said the box went silent; its next line clears it
         self._keeper: threading.Thread | None = None
         self._handshakers: list[
             threading.Thread
@@ -270,6 +275,11 @@ class SyncBox:
         """True while the port is open and working."""
         return self._connected.is_set()
 
+    @property
+    def heard(self) -> bool:
+        """True while a valid line came from the box within the last `SILENT_S`."""
+        return time.monotonic() - self.last_heard_s <= SILENT_S
+
     def _open_port(self) -> None:
         try:
             self._ser = serial.Serial(
@@ -279,6 +289,7 @@ class SyncBox:
             raise SyncBoxError(f"{self.port}: cannot open the sync box ({err})") from err
         self._splitter.reset()
         self._box_seq = None
+        self._opened_s = time.monotonic()
         self._connected.set()
 
     def _handshake(self) -> None:
@@ -408,6 +419,9 @@ class SyncBox:
             log.debug("%s: line dropped (%s): %r", self.port, err, line)
             return
         self.last_heard_s = t_receive_s
+        if self._silent:
+            self._silent = False
+            log.warning("%s: the sync box is heard again", self.port)
 
     def _handle(self, msg: Message, t_receive_s: float) -> None:
         if msg.kind == "READY":
@@ -481,10 +495,27 @@ class SyncBox:
         self._handshakers = [t for t in self._handshakers if t.is_alive()] + [handshaker]
         handshaker.start()
 
+    def _quiet_s(self) -> float:
+        """How long nothing came from the box, counted from the port's opening at most."""
+        heard_s = self.last_heard_s if not math.isnan(self.last_heard_s) else float("-inf")
+        return time.monotonic() - max(heard_s, self._opened_s)
+
     def _keep_clock(self) -> None:
-        """One PING every `resync_period_s` while the box is connected and synchronised."""
+        """One PING every `resync_period_s` while the box is connected and synchronised; a
+        warning where it was not heard for over `SILENT_S` (capture notes, 6.3)."""
         while not self._keeper_stop.wait(self.resync_period_s):
-            if not self.connected or not self.clock.ready:
+            if not self.connected:
+                continue
+            silent_s = self._quiet_s()
+            if silent_s > SILENT_S and not self._silent:
+                self._silent = True
+                self.stats.silences += 1
+                log.warning(
+                    "%s: nothing heard from the sync box for %.1f s (no heartbeat, no reply): "
+                    "it is marked not heard",
+                    self.port, silent_s,
+                )  # fmt: skip
+            if not self.clock.ready:
                 continue
             if not self._handshake_lock.acquire(blocking=False):
                 continue  # a handshake is fitting the clock anew

@@ -52,12 +52,13 @@ class LedLatencyResult:
     duration_s: float
     slot_ms: int
     at_scan_edge: bool = False  # the best lag is the scan's limit: the latency is there or beyond
+    problems: tuple[str, ...] = ()  # what the sync box lost during the pattern (edges missing?)
 
     @property
     def doubtful(self) -> bool:
-        """The LED's brightness follows the pattern only loosely (see `MIN_SCORE`), or the
-        best lag is the edge of the scanned range."""
-        return self.score < MIN_SCORE or self.at_scan_edge
+        """The LED's brightness follows the pattern only loosely (see `MIN_SCORE`), the best
+        lag is the edge of the scanned range, or the sync box lost lines during the pattern."""
+        return self.score < MIN_SCORE or self.at_scan_edge or bool(self.problems)
 
     def save(self, path: Path) -> None:
         """Write the result as JSON (atomically)."""
@@ -109,6 +110,7 @@ def measure_led_latency(
     pattern_s = n_slots * slot_ms / 1000.0
     sync.arm()
     _drain(sync.events)
+    before = _box_health(sync)
     camera.discard_queued()
     sync.led("PRBS", slot_ms, n_slots, LED_SEED)
     total_s = pattern_s + TAIL_S
@@ -129,6 +131,7 @@ def measure_led_latency(
         except SyncBoxError as err:
             log.warning("could not switch the LED off after the check: %s", err)
     edges = [e for e in _drain(sync.events) if e.source == "LED"]
+    problems = _box_problems(sync, before, edges)
     if len(edges) < 4:
         raise SyncBoxError(
             f"the sync box reported {len(edges)} LED edges over {pattern_s:.1f} s of pattern "
@@ -163,7 +166,47 @@ def measure_led_latency(
         duration_s=pattern_s,
         slot_ms=slot_ms,
         at_scan_edge=int(np.argmax(estimate.scores)) in (0, len(estimate.scores) - 1),
+        problems=problems,
     )
+
+
+def _box_health(sync: SyncBox) -> dict[str, int]:
+    """The sync box's counters of lost lines, garbled lines, disconnects, restarts, silences."""
+    st = sync.stats
+    return {
+        "lost_messages": st.lost_messages,
+        "bad_lines": st.bad_lines,
+        "disconnects": st.disconnects,
+        "resets": st.resets,
+        "silences": st.silences,
+    }
+
+
+def _box_problems(sync: SyncBox, before: dict[str, int], edges: list[SyncEvent]) -> tuple[str, ...]:
+    """What the sync box lost during the pattern; raises where it restarted or its port was
+    lost (its clock started again and the pattern stopped: the edges say nothing)."""
+    new = {k: v - before[k] for k, v in _box_health(sync).items()}
+    if new["disconnects"] or new["resets"] or any(e.epoch != sync.epoch for e in edges):
+        raise SyncBoxError(
+            "the sync box was disconnected or restarted during the LED pattern (its clock "
+            "started again and the pattern stopped); run the check again"
+        )
+    problems = []
+    if new["lost_messages"]:
+        problems.append(
+            f"{new['lost_messages']} lines from the sync box were lost (gaps in its numbering): "
+            "LED edges may be missing"
+        )
+    if new["bad_lines"]:
+        problems.append(
+            f"{new['bad_lines']} garbled lines from the sync box were dropped: LED edges may be "
+            "missing"
+        )
+    if new["silences"] or not sync.heard:
+        problems.append("the sync box was not heard for over 3 s: LED edges may be missing")
+    for problem in problems:
+        log.warning("LED check: %s", problem)
+    return tuple(problems)
 
 
 def _on_final_clock(sync: SyncBox, edges: list[SyncEvent]) -> np.ndarray:

@@ -395,3 +395,25 @@ def test_a_clock_without_round_trips_has_no_quickest_one():
     from drivers.sync import ClockMap
 
     assert np.isnan(ClockMap().rtt_min_s)
+
+
+def test_a_box_not_heard_for_3_s_is_said_to_be(box, caplog):
+    # The box sends a heartbeat a second; one that went quiet (hung firmware, a USB hub that
+    # stopped forwarding) with its port open was not noticed at all.
+    from drivers.sync import SILENT_S
+
+    dev = SyncBox(str(box.link_path), sync_rounds=2, reply_timeout_s=0.2, resync_period_s=0.2)
+    try:
+        assert dev.heard and dev.stats.silences == 0
+        with caplog.at_level(logging.WARNING, logger="drivers.sync"):
+            box.silent = True
+            wait_until(lambda: dev.stats.silences == 1, SILENT_S + 2.0)
+            assert dev.stats.silences == 1 and not dev.heard
+            box.silent = False
+            wait_until(lambda: dev.heard, 3.0)
+        assert dev.heard and dev.stats.silences == 1
+        said = [r.getMessage() for r in caplog.records]
+        assert any("nothing heard from the sync box" in m for m in said)
+        assert any("heard again" in m for m in said)
+    finally:
+        dev.close()

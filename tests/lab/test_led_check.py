@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.sync import SyncBoxError, SyncEvent
+from drivers.sync import SyncBoxError, SyncEvent, SyncStats
 from lab.cli import main
 from lab.latency import led_latency
 from lab.led_check import find_led, measure_led_latency, temporal_spread
@@ -171,6 +171,9 @@ class _FlashingScope:
         self.t_frames, self.brightness, t_edges, levels = _flashes(latency_s, 0.008, 12.0)
         self.clock = _BoxClock(drift_ppm)
         self.epoch = 0
+        self.stats = SyncStats()
+        self.heard = True
+        self.on_pattern = lambda: None  # what else the box does while the pattern runs
         self.edges = [
             SyncEvent(k, self.clock.box_us(t), t + mapped_late(t), "LED", int(v), float(t))
             for k, (t, v) in enumerate(zip(t_edges, levels, strict=True))
@@ -191,6 +194,7 @@ class _FlashingScope:
         if args[0] == "PRBS":
             for edge in self.edges:
                 self.events.put(edge)
+            self.on_pattern()
 
     def arm(self) -> None: ...
     def disarm(self) -> None: ...
@@ -262,3 +266,48 @@ def test_edges_are_mapped_with_the_clock_fit_made_after_the_pattern(monkeypatch)
     result = measure_led_latency(scope, scope, duration_s=4.0)  # type: ignore[arg-type]
     assert abs(result.latency_s - 0.06) < 0.001, result.latency_s  # before: 4.2 ms off
     assert result.score > 0.99
+
+
+@pytest.mark.parametrize(
+    ("counter", "said"),
+    [
+        ("lost_messages", "2 lines from the sync box were lost"),
+        ("bad_lines", "2 garbled lines from the sync box were dropped"),
+        ("silences", "not heard for over 3 s"),
+    ],
+)
+def test_lines_the_box_lost_during_the_pattern_make_the_result_doubtful(
+    counter: str, said: str, monkeypatch
+) -> None:
+    # The box's health was not looked at: edges lost with the lines that carried them changed
+    # the waveform fitted, and the result was reported as sound.
+    scope = _FlashingScope(0.06, monkeypatch)
+
+    def lose_lines() -> None:
+        setattr(scope.stats, counter, getattr(scope.stats, counter) + 2)
+
+    scope.on_pattern = lose_lines
+    result = measure_led_latency(scope, scope, duration_s=4.0)  # type: ignore[arg-type]
+    assert result.doubtful and len(result.problems) == 1 and said in result.problems[0]
+    assert result.score > 0.99  # the fit alone looked sound
+
+
+@pytest.mark.parametrize("counter", ["disconnects", "resets", "epoch"])
+def test_a_box_restarted_during_the_pattern_fails_the_check(counter: str, monkeypatch) -> None:
+    scope = _FlashingScope(0.06, monkeypatch)
+
+    def restart() -> None:
+        if counter == "epoch":  # its restart seen by the events' boot only
+            scope.epoch += 1
+        else:
+            setattr(scope.stats, counter, 1)
+
+    scope.on_pattern = restart
+    with pytest.raises(SyncBoxError, match="disconnected or restarted during the LED pattern"):
+        measure_led_latency(scope, scope, duration_s=4.0)  # type: ignore[arg-type]
+
+
+def test_a_sound_check_has_no_problems(monkeypatch) -> None:
+    scope = _FlashingScope(0.06, monkeypatch)
+    result = measure_led_latency(scope, scope, duration_s=4.0)  # type: ignore[arg-type]
+    assert result.problems == () and not result.doubtful
