@@ -24,6 +24,7 @@ from lab.rig import Rig
 from protocol.calibration import CameraToRobot
 from protocol.plan import ExperimentPlan, RunSpec
 from protocol.records import Event, StereoFrame
+from protocol.rig import RigConfig
 from protocol.trajectory import Rotation, Trajectory, as_rotation, generate_trajectory
 from tracking.backends import Backends, build_backends
 from tracking.masking import mask_frame
@@ -33,11 +34,13 @@ from tracking.tracker3d import Tracker3D
 log = logging.getLogger(__name__)
 
 
-# Paths are planned at the fastest stream rate of the supported arms (UR e-Series servoL, 500 Hz):
-# the ABB (250 Hz) and a CB3 (125 Hz) take every 2nd or 4th sample as it is, where a path
-# planned at 250 Hz and resampled at 500 Hz by straight lines would turn a corner at every
+# The ABB answers each EGM feedback datagram with the path at its time, so its paths are
+# planned at the fastest rate of the supported arms' streams (UR e-Series servoL, 500 Hz); a UR
+# streams the path resampled by straight lines at its RTDE frequency, so its paths are planned at
+# that rate. A path planned at 250 Hz and resampled at 500 Hz would turn a corner at every
 # planned sample (an acceleration alternating between 0 and twice the planned one).
 STREAM_RATE_HZ = 500.0
+_UR_KINDS = ("ur", "ur-mock")
 _TAIL_S = 0.3  # frames kept after the trajectory ends, so the last poses are seen
 
 
@@ -72,6 +75,11 @@ def stage_rotation(cam_to_robot: CameraToRobot | None) -> Rotation | None:
     return as_rotation(cam_to_robot.rotation)
 
 
+def stream_rate_hz(config: RigConfig) -> float:
+    """The rate the rig's paths are planned at: a UR's RTDE frequency, else STREAM_RATE_HZ."""
+    return config.robot.rtde_frequency_hz if config.rig in _UR_KINDS else STREAM_RATE_HZ
+
+
 def planned_trajectories(
     plan: ExperimentPlan, rig: Rig, cam_to_robot: CameraToRobot | None = None
 ) -> list[tuple[RunSpec, Trajectory]]:
@@ -85,7 +93,7 @@ def planned_trajectories(
         raise PlanRejectedError(str(err)) from None
     for spec in specs:
         try:
-            traj = generate_trajectory(spec.trajectory, STREAM_RATE_HZ)
+            traj = generate_trajectory(spec.trajectory, stream_rate_hz(rig.config))
         except ValueError as err:
             raise PlanRejectedError(f"run {spec.run_id}: {err}") from None
         try:

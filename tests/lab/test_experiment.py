@@ -94,6 +94,19 @@ def test_planned_paths_keep_the_acceleration_limit_at_each_arms_stream_rate(
     )
 
 
+@pytest.mark.parametrize("rtde_frequency_hz", [125.0, 300.0, 400.0, 450.0, 500.0])
+def test_a_ur_rigs_paths_are_planned_at_its_stream_rate(rig, rtde_frequency_hz: float) -> None:
+    """The UR streams its path at the RTDE frequency: planned at another rate (500 Hz), the
+    resampled Z path at 300-450 Hz went over the acceleration limit at its reversals."""
+    robot = rig.config.robot.model_copy(update={"rtde_frequency_hz": rtde_frequency_hz})
+    ur = replace(rig, config=rig.config.model_copy(update={"rig": "ur-mock", "robot": robot}))
+    plan = _plan(stages=["z"], velocities_mm_s=[80.0], duration_s=6.0)
+    ((_, traj),) = planned_trajectories(plan, ur)
+    path = traj.resample(rtde_frequency_hz)
+    assert np.allclose(path.t_s, traj.t_s) and np.allclose(path.position_mm, traj.position_mm)
+    MotionGuard(ur.config.safety).check_path(path.t_s, path.position_mm)
+
+
 def test_camera_stage_axes_without_a_calibration_are_refused_before_any_motion(
     rig, tmp_path: Path
 ) -> None:
