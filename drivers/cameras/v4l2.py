@@ -245,6 +245,11 @@ class OpenCVGrabber:
                 for frame in ready:
                     self._on_frame(frame)
         except BaseException as err:  # handed to the reader thread, which raises it
+            if isinstance(err, Exception) and not isinstance(err, CameraError):
+                # cv2.error, ValueError...: callers catch CameraError
+                wrapped = CameraError(f"{self.settings.device}: {type(err).__name__}: {err}")
+                wrapped.__cause__ = err
+                err = wrapped
             self.error = err
             log.error("%s: capture thread stopped: %s", self.settings.device, err)
         finally:  # here, never beside a grab() in progress

@@ -385,3 +385,28 @@ def test_a_device_whose_buffer_times_are_on_another_clock_is_said_to_be(monkeypa
     assert grabber.receive_stamped == 8
     warnings = [r for r in caplog.records if "not on this host's monotonic clock" in r.message]
     assert len(warnings) == 1  # once, when the first frames have decided
+
+
+@pytest.mark.parametrize("raised", [cv2.error("conversion failed"), ValueError("bad shape")])
+def test_another_error_in_a_capture_thread_is_a_camera_error(monkeypatch, raised: Exception):
+    # A cv2.error or ValueError in a capture thread was raised to the reader as it was: the
+    # preflight check, which catches CameraError, crashed instead of failing its line.
+    from drivers.cameras import v4l2
+
+    class Failing(ScriptedCapture):
+        def retrieve(self) -> tuple[bool, np.ndarray]:
+            raise raised
+
+    capture = Failing([0.01] * 5)
+    monkeypatch.setattr(v4l2, "open_capture", lambda settings: capture)
+    cfg = CameraConfig(
+        left_device="/dev/video-x", right_device="/dev/video-y",
+        width=W, height=H, fps=30, fourcc="YUYV",
+    )  # fmt: skip
+    cam = V4L2StereoCamera(cfg)
+    try:
+        with pytest.raises(CameraError, match=f"/dev/video-.: {type(raised).__name__}") as info:
+            cam.read(2.0)
+    finally:
+        cam.close()
+    assert info.value.__cause__ is raised
