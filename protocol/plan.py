@@ -7,7 +7,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from protocol.poses import PoseSetSpec
-from protocol.trajectory import Rotation, Stage, TrajectorySpec
+from protocol.trajectory import Rotation, Stage, TrajectorySpec, check_box_mm
 
 Phantom = Literal["tissue", "print3d"]
 
@@ -92,7 +92,9 @@ class ExperimentPlan(BaseModel):
     )
     repetitions: int = Field(default=3, ge=1, le=20)
     duration_s: float = Field(default=30.0, gt=0, le=600)
-    box_mm: tuple[float, float, float] = (30.0, 30.0, 30.0)
+    box_mm: tuple[float, float, float] = Field(
+        default=(30.0, 30.0, 30.0), description="sides of the box the paths stay in, mm (> 0)"
+    )
     max_accel_mm_s2: float = Field(default=2000.0, gt=0)
     grid_size: int = Field(default=3, ge=1, le=20)
     template_px: int = Field(default=100, ge=4, le=1000)
@@ -116,6 +118,11 @@ class ExperimentPlan(BaseModel):
         if any(x <= 0 for x in v):
             raise ValueError("velocities must be positive")
         return v
+
+    @field_validator("box_mm")
+    @classmethod
+    def _box(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        return check_box_mm(v)
 
     @model_validator(mode="after")
     def _unique(self) -> ExperimentPlan:

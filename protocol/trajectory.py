@@ -12,6 +12,7 @@ and the image plane), else the robot base's; positions are always in the robot b
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -34,6 +35,14 @@ def as_rotation(matrix: object) -> Rotation:
 STAGE_AXES: dict[str, tuple[int, ...]] = {"z": (2,), "xy": (0, 1), "xyz": (0, 1, 2)}
 _STAGE_CODE = {"z": 1, "xy": 2, "xyz": 3}
 _DS_MM = 0.02  # arclength resolution of the dense path
+_MAX_WAYPOINTS = 1_000_000  # a path needing more stops than this is refused, not built
+
+
+def check_box_mm(box_mm: tuple[float, float, float]) -> tuple[float, float, float]:
+    """`box_mm` as it is if every side is finite and positive (mm), else a ValueError."""
+    if any(not (math.isfinite(side) and side > 0.0) for side in box_mm):
+        raise ValueError(f"box_mm sides must be finite and positive (mm), got {box_mm}")
+    return box_mm
 
 
 class TrajectorySpec(BaseModel):
@@ -53,6 +62,11 @@ class TrajectorySpec(BaseModel):
         description="the camera's axes in the robot base frame (columns): the stage moves along "
         "them, so that z is depth; None: along the robot base axes",
     )
+
+    @field_validator("box_mm")
+    @classmethod
+    def _box(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        return check_box_mm(v)
 
     @field_validator("R_robot_cam")
     @classmethod
@@ -113,12 +127,26 @@ class Trajectory:
         )
 
 
-def _waypoints_1d(rng: np.random.Generator, half: float, length_needed: float) -> list[np.ndarray]:
+def _waypoints_1d(
+    rng: np.random.Generator, half: float, length_needed: float, what: str = "the path"
+) -> list[np.ndarray]:
     """Random stops in [-half, half], each at least `half` from the one before: long strokes, so
-    most of a Z run is at cruise speed. From the centre only the two faces are that far."""
+    most of a Z run is at cruise speed. From the centre only the two faces are that far. Every
+    stroke adds at least `half`, so the stops needed are bounded; `what` names the path in the
+    ValueError raised where they would be unbounded or too many."""
+    if not (math.isfinite(half) and half > 0.0 and math.isfinite(length_needed)):
+        raise ValueError(f"{what}: cannot make progress with half-stroke {half} mm")
+    max_points = math.ceil(length_needed / half) + 2
+    if max_points > _MAX_WAYPOINTS:
+        raise ValueError(
+            f"{what}: {max_points} stops of {half:g} mm needed, over {_MAX_WAYPOINTS}: "
+            "the box is too small for the speed and duration"
+        )
     points = [np.zeros(1)]
     total = 0.0
     while total < length_needed:
+        if len(points) > max_points:
+            raise ValueError(f"{what}: the strokes make no progress")
         at = float(points[-1][0])
         if at > 0.0:
             target = rng.uniform(-half, at - half)
@@ -272,7 +300,8 @@ def generate_trajectory(spec: TrajectorySpec, rate_hz: float = 250.0) -> Traject
     # Centripetal acceleration at a fillet: at most 0.9 a_max; at least 2 mm radius so a corner stays a curve.
     radius = max(v * v / (0.9 * a), 2.0)
     if len(axes) == 1:
-        points = _waypoints_1d(rng, float(half[0]), length_needed)
+        what = f"{spec.stage} path at {v:g} mm/s in box {spec.box_mm} mm, seed {spec.seed}"
+        points = _waypoints_1d(rng, float(half[0]), length_needed, what)
         dense = _dense_filleted(points, radius)
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
         waypoint_s = np.cumsum(

@@ -12,6 +12,7 @@ from protocol.pose import Pose, rotvec_to_matrix
 from protocol.trajectory import (
     STAGE_AXES,
     TrajectorySpec,
+    _waypoints_1d,
     as_rotation,
     generate_trajectory,
 )  # fmt: skip
@@ -147,3 +148,27 @@ def test_the_stage_rotation_must_be_a_rotation() -> None:
         TrajectorySpec(R_robot_cam=((2.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)))
     with pytest.raises(ValueError, match="rotation matrix"):
         TrajectorySpec(R_robot_cam=((-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)))
+
+
+@pytest.mark.parametrize(
+    "box_mm", [(30, 30, 0), (30, 30, -30), (0, 30, 30), (30, float("nan"), 30)]
+)
+def test_a_box_side_that_is_not_positive_is_refused(box_mm: tuple[float, float, float]) -> None:
+    """A flat box made a Z path loop without end, a negative one a one-sided stroke."""
+    with pytest.raises(ValueError, match="box_mm"):
+        TrajectorySpec(stage="z", box_mm=box_mm)
+    with pytest.raises(ValueError, match="box_mm"):
+        ExperimentPlan(box_mm=box_mm)
+
+
+def test_z_stops_that_cannot_make_progress_are_an_error_naming_the_path() -> None:
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="z path at 50 mm/s"):
+        _waypoints_1d(rng, 0.0, 100.0, "z path at 50 mm/s")
+    with pytest.raises(ValueError, match="too small"):
+        _waypoints_1d(rng, 1e-6, 3000.0, "z path")
+    spec = TrajectorySpec.model_construct(
+        **{**TrajectorySpec(stage="z").__dict__, "box_mm": (30.0, 30.0, 0.0)}
+    )
+    with pytest.raises(ValueError, match=r"z path at 50 mm/s in box \(30.0, 30.0, 0.0\)"):
+        generate_trajectory(spec)
