@@ -47,9 +47,7 @@ def calibrate_rig(
     unless it sets its own centre); saves the fit and the stereo calibration it was made with
     (stereo.yaml) to `out_dir`, where `observations.jsonl` keeps every pose as it is observed
     (`resume` goes on from it)."""
-    spec = poses or PoseSetSpec()
-    if "centre_mm" not in spec.model_fields_set:
-        spec = spec.model_copy(update={"centre_mm": tuple(float(v) for v in rig.home.position_mm)})
+    spec = (poses or PoseSetSpec()).centred_on(rig.home.position_mm)
     board = _board(rig)
     rig.mount.mount("checkerboard")
     rig.robot.move_to(rig.home, speed_mm_s)

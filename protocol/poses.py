@@ -2,22 +2,55 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_serializer, model_validator
 
 
 class PoseSetSpec(BaseModel):
-    """A grid of positions (robot base frame, mm) for the checkerboard to visit."""
+    """A grid of positions (robot base frame, mm) for the checkerboard to visit.
+
+    `centre_mm` left out (or null) means the rig's home (`centred_on`); a spec that sets none is
+    saved with `centre_mm: null`, so a saved template still follows the home of the rig it is
+    used on."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    centre_mm: tuple[float, float, float] = (400.0, 0.0, 300.0)
+    centre_mm: tuple[float, float, float] = Field(
+        default=(400.0, 0.0, 300.0),
+        description="centre of the grid (mm); left out or null: the rig's home_mm",
+    )
     size_mm: tuple[float, float, float] = (25.0, 25.0, 25.0)
     counts: tuple[int, int, int] = (5, 5, 5)
     held_out_fraction: float = Field(default=0.2, ge=0.0, lt=1.0)
     seed: int = 0
+
+    @model_validator(mode="before")
+    @classmethod
+    def _null_centre(cls, data: object) -> object:
+        """`centre_mm: null` is the same as leaving it out: the rig's home."""
+        if isinstance(data, dict) and "centre_mm" in data and data["centre_mm"] is None:
+            return {k: v for k, v in data.items() if k != "centre_mm"}
+        return data
+
+    @field_serializer("centre_mm")
+    def _dump_centre(
+        self, centre_mm: tuple[float, float, float]
+    ) -> tuple[float, float, float] | None:
+        return centre_mm if self.centres_itself else None
+
+    @property
+    def centres_itself(self) -> bool:
+        """Whether the spec sets its own centre (else it is centred on the rig's home)."""
+        return "centre_mm" in self.model_fields_set
+
+    def centred_on(self, home_mm: Iterable[float]) -> PoseSetSpec:
+        """This spec with its centre resolved: its own, or `home_mm` where it sets none."""
+        if self.centres_itself:
+            return self
+        return self.model_copy(update={"centre_mm": tuple(float(v) for v in home_mm)})
 
 
 @dataclass(frozen=True)

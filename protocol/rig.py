@@ -8,7 +8,15 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SecretStr,
+    field_serializer,
+    field_validator,
+    model_validator,
+)
 
 from protocol.errors import ConfigError
 from protocol.io import load_model
@@ -63,7 +71,10 @@ class RobotConfig(StrictModel):
 
     host: str = "127.0.0.1"
     rws_port: int = Field(
-        default=80, ge=1, le=65535, description="default 80 for RWS 1.0, 443 for RWS 2.0"
+        default=80,
+        ge=1,
+        le=65535,
+        description="left out or null: 80 for RWS 1.0, 443 for RWS 2.0 (follows rws_version)",
     )
     rws_version: Literal[1, 2] = Field(
         default=1, description="1: IRC5, RobotWare 6 (HTTP); 2: OmniCore, RobotWare 7 (HTTPS)"
@@ -109,11 +120,24 @@ class RobotConfig(StrictModel):
 
     @model_validator(mode="before")
     @classmethod
-    def _rws2_port(cls, data: object) -> object:
-        """RWS 2.0 is served on HTTPS: port 443 unless one is given."""
-        if isinstance(data, dict) and data.get("rws_version") == 2 and "rws_port" not in data:
-            return {**data, "rws_port": 443}
+    def _null_port(cls, data: object) -> object:
+        """`rws_port: null` is the same as leaving it out: the port of the RWS version."""
+        if isinstance(data, dict) and "rws_port" in data and data["rws_port"] is None:
+            return {k: v for k, v in data.items() if k != "rws_port"}
         return data
+
+    @model_validator(mode="after")
+    def _version_port(self) -> RobotConfig:
+        """A port not given follows the RWS version, also when the version is set later: 80 for
+        RWS 1.0 (HTTP), 443 for RWS 2.0 (HTTPS)."""
+        if "rws_port" not in self.model_fields_set:
+            self.__dict__["rws_port"] = 443 if self.rws_version == 2 else 80  # stays "not set"
+        return self
+
+    @field_serializer("rws_port")
+    def _dump_port(self, rws_port: int) -> int | None:
+        """A port not given is saved as null, so a saved template still follows rws_version."""
+        return rws_port if "rws_port" in self.model_fields_set else None
 
     @field_validator("rws_cert_sha256")
     @classmethod
