@@ -22,8 +22,8 @@ onto host monotonic time by a linear fit over PING round trips, keeping the quic
 at connect, then one a second, so the fit follows the box clock's drift.
 On a lost port the reader closes it and reopens the same path (use /dev/serial/by-id/...) with
 back-off, then redoes the handshake and the clock fit; the gap is reported as an event.
-A box that reboots with its port open (it sends READY, or its numbering starts again) gets a new
-clock fit and is re-armed the same way.
+A box that reboots with its port open (it sends READY, or its clock goes back) gets a new clock
+fit and is re-armed the same way; numbering that goes back while the clock goes on is a wrap.
 """
 
 from __future__ import annotations
@@ -41,6 +41,7 @@ import serial
 log = logging.getLogger(__name__)
 
 MAX_LINE = 96
+CLOCK_BACK_US = 500_000  # the box's clock going back by more: it restarted (lines may cross)
 SILENT_S = 3.0  # a box not heard for longer (1 Hz heartbeats, PONGs) is marked not heard
 
 
@@ -193,8 +194,9 @@ class SyncStats:
     lost_messages: int = 0
     disconnects: int = 0
     reconnects: int = 0
-    resets: int = 0  # the box rebooted with its port still open (READY, or its numbering restarted)
+    resets: int = 0  # the box rebooted with its port still open (READY, or its clock went back)
     late_replies: int = 0  # replies that came after their request had timed out (dropped)
+    unmapped_events: int = 0  # events dropped as they came before a restart's clock fit
     silences: int = 0  # times the box, connected, was not heard for over SILENT_S
     gaps: list[tuple[float, float]] = field(default_factory=list)
 
@@ -236,6 +238,7 @@ class SyncBox:
         self._reply_ready = threading.Condition(self._lock)
         self._host_seq = 0
         self._box_seq: int | None = None
+        self._box_t_us: int | None = None  # the box time of its last event or heartbeat
         self._handshake_lock = threading.Lock()
         self._box_epoch = 0  # +1 each time the box's clock restarts (reconnect, reset)
         self._stop = threading.Event()
@@ -288,7 +291,7 @@ class SyncBox:
         except (serial.SerialException, OSError) as err:
             raise SyncBoxError(f"{self.port}: cannot open the sync box ({err})") from err
         self._splitter.reset()
-        self._box_seq = None
+        self._box_seq = self._box_t_us = None
         self._opened_s = time.monotonic()
         self._connected.set()
 
@@ -428,15 +431,15 @@ class SyncBox:
             if self.clock.ready:  # else a handshake is under way and will fit the new clock
                 self._box_reset("it sent READY")
         elif msg.kind in ("EVT", "HB"):
-            b = int(msg.fields[0])
+            b, t_us = int(msg.fields[0]), int(msg.fields[1])
             if msg.kind == "EVT":
-                t_us, source, value = int(msg.fields[1]), msg.fields[2], int(msg.fields[3])
-            if self._box_seq is not None and b < self._box_seq and self.clock.ready:
-                self._box_reset(f"its numbering went back from {self._box_seq} to {b}")
-            elif self._box_seq is not None and b > self._box_seq + 1:
-                self.stats.lost_messages += b - self._box_seq - 1
-            self._box_seq = b
-            if msg.kind == "EVT" and self.clock.ready:
+                source, value = msg.fields[2], int(msg.fields[3])
+            self._follow_box(b, t_us)
+            if msg.kind == "EVT":
+                if not self.clock.ready:  # a restart's handshake has not fitted the clock yet
+                    self.stats.unmapped_events += 1
+                    log.debug("%s: event before the clock fit dropped: %s", self.port, msg)
+                    return
                 t_host_s, epoch = self.clock.to_host(t_us), self._box_epoch
                 self.events.put(SyncEvent(b, t_us, t_host_s, source, value, t_receive_s, epoch))
         elif msg.kind in ("VER", "PONG", "OK", "ERR"):
@@ -450,6 +453,26 @@ class SyncBox:
                     return
                 self._replies[h] = (msg, t_receive_s)
                 self._reply_ready.notify_all()
+
+    def _follow_box(self, b: int, t_us: int) -> None:
+        """Count lost lines from the box's numbering; a restart where its clock went back (by
+        over `CLOCK_BACK_US`, or at all where its numbering went back too); numbering that went
+        back while its clock went on is a wrap of the counter."""
+        seq, last_us = self._box_seq, self._box_t_us
+        went_back_us = last_us - t_us if last_us is not None else 0
+        numbering_back = seq is not None and b < seq
+        if self.clock.ready and (
+            went_back_us > CLOCK_BACK_US or (numbering_back and went_back_us > 0)
+        ):
+            self._box_reset(
+                f"its clock went back {went_back_us / 1e6:.3f} s"
+                + (f" and its numbering from {seq} to {b}" if numbering_back else "")
+            )
+        elif numbering_back:
+            log.debug("%s: the box's numbering wrapped (%s to %d)", self.port, seq, b)
+        elif seq is not None and b > seq + 1:
+            self.stats.lost_messages += b - seq - 1
+        self._box_seq, self._box_t_us = b, t_us
 
     def _lost(self, err: BaseException) -> None:
         t_lost = time.monotonic()
@@ -477,7 +500,7 @@ class SyncBox:
         it is disarmed."""
         log.warning("%s: sync box restarted (%s); refitting its clock", self.port, why)
         self.stats.resets += 1
-        self._box_seq = None
+        self._box_seq = self._box_t_us = None
         self._restart_session()
 
     def _restart_session(self) -> None:

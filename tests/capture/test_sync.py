@@ -417,3 +417,50 @@ def test_a_box_not_heard_for_3_s_is_said_to_be(box, caplog):
         assert any("heard again" in m for m in said)
     finally:
         dev.close()
+
+
+def test_box_clock_going_back_counts_as_a_reset(box):
+    # A restart was seen only where the numbering went back: a box whose READY was lost and
+    # whose numbering went on (kept across the restart, or the lines between lost) kept the
+    # old boot's clock fit, and its events were mapped seconds off.
+    dev = SyncBox(str(box.link_path), sync_rounds=2)
+    try:
+        box._event("HB", box.box_us())
+        wait_until(lambda: dev._box_seq == box._box_seq, 2.0)
+        box.clock_offset_us = 2_000_000  # restarted: its clock from near zero, READY lost
+        box._event("HB", box.box_us())
+        wait_until(lambda: dev.stats.resets == 1, 2.0)
+        assert dev.stats.resets == 1
+        wait_until(lambda: clock_error_s(dev, box) < 0.002, 3.0)
+        assert clock_error_s(dev, box) < 0.002
+    finally:
+        dev.close()
+
+
+def test_box_numbering_that_wraps_while_its_clock_goes_on_is_no_reset(box):
+    dev = SyncBox(str(box.link_path), sync_rounds=2)
+    try:
+        box._box_seq = 65534
+        box._event("HB", box.box_us())
+        wait_until(lambda: (dev._box_seq or 0) >= 65535, 2.0)
+        box._box_seq = -1  # a 16-bit counter wrapped: the next line is number 0
+        box._event("HB", box.box_us())
+        box._event("HB", box.box_us())
+        wait_until(lambda: 1 <= (dev._box_seq or 0) < 100, 2.0)  # (the mock's own heartbeats)
+        assert 1 <= (dev._box_seq or 0) < 100
+        assert dev.stats.resets == 0 and dev.stats.lost_messages == 0
+    finally:
+        dev.close()
+
+
+def test_events_before_a_restarts_clock_fit_are_counted(box):
+    # after a restart the events that come before the new fit cannot be mapped: they were
+    # dropped without a trace
+    dev = SyncBox(str(box.link_path), sync_rounds=2)
+    try:
+        dev.clock = ClockMap()  # as a restart leaves it until the handshake has fitted it
+        box._event("EVT", box.box_us(), "LED", 1)
+        wait_until(lambda: dev.stats.unmapped_events == 1, 2.0)
+        assert dev.stats.unmapped_events == 1 and dev.events.empty()
+    finally:
+        dev.close()
