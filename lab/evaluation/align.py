@@ -24,11 +24,15 @@ GAP_MOTION_MM = 0.1
 # within this of its last pose; before and after it stands still (the pose at rest before the
 # stream, the pre-roll, the tail after it), and those frames are not compared.
 REST_MM = 0.1
+# The initial position both paths are made relative to: the median of the valid frames within
+# this before the motion (the tracker's first frame, the pre-roll), where the robot stands still;
+# the first compared frame where there are none.
+REFERENCE_S = 0.5
 
 
 @dataclass(frozen=True)
 class AlignedPaths:
-    """Displacements from the first valid tracked sample at the tracked frames' times: robot
+    """Displacements from the initial position (REFERENCE_S) at the tracked frames' times: robot
     frame, or the camera's axes after `in_camera_axes`. `n_frames` counts the frames that show
     the robot's motion (`motion_window`), `n_valid` those of them compared."""
 
@@ -106,12 +110,19 @@ def align(run: RunData, cam_to_robot: CameraToRobot, video_latency_s: float = 0.
             "run %s: %d frames fall in gaps of the robot log and are not compared",
             run.meta.run_id, int(gap.sum()),
         )  # fmt: skip
-    keep = run.track_valid & inside & ~gap & np.all(np.isfinite(run.track_position_cam_mm), axis=1)
+    usable = run.track_valid & np.all(np.isfinite(run.track_position_cam_mm), axis=1)
+    keep = usable & inside & ~gap
     t = t_scene[keep]
     if len(t) == 0:
         empty = np.zeros((0, 3))
         return AlignedPaths(t, empty, empty, int(inside.sum()), 0)
     cam = run.track_position_cam_mm[keep]
-    tracked = cam_to_robot.apply_direction(cam - cam[0])
     truth = truth_at(run, t)
-    return AlignedPaths(t, tracked, truth - truth[0], int(inside.sum()), int(keep.sum()))
+    at_rest = usable & (t_scene < t_first) & (t_scene >= t_first - REFERENCE_S)
+    if at_rest.any():  # one frame's error would otherwise offset the whole run
+        cam_0 = np.median(run.track_position_cam_mm[at_rest], axis=0)
+        truth_0 = np.median(truth_at(run, t_scene[at_rest]), axis=0)
+    else:
+        cam_0, truth_0 = cam[0], truth[0]
+    tracked = cam_to_robot.apply_direction(cam - cam_0)
+    return AlignedPaths(t, tracked, truth - truth_0, int(inside.sum()), int(keep.sum()))

@@ -49,17 +49,15 @@ def path_errors_mm(
 
 
 def errors_mm(paths: AlignedPaths, axes: tuple[int, ...]) -> np.ndarray:
-    """Per-frame Euclidean distance between tracked and true displacement over `axes`."""
-    if len(paths.t_s) == 0:
-        return np.zeros(0)
-    return path_errors_mm(paths.tracked_mm, paths.truth_mm, axes)
+    """Per-frame Euclidean distance between tracked and true displacement over `axes` (both
+    already relative to the run's initial position)."""
+    return np.linalg.norm((paths.tracked_mm - paths.truth_mm)[:, list(axes)], axis=1)
 
 
 def compute_metrics(
     paths: AlignedPaths, axes: tuple[int, ...], video_latency_s: float
 ) -> RunMetrics:
-    """Summarise aligned paths; NaN errors when no frame could be compared (one frame alone is
-    only the start both paths are made relative to: its error is 0 by construction)."""
+    """Summarise aligned paths; NaN errors when fewer than two frames could be compared."""
     e = errors_mm(paths, axes)
     nan = float("nan")
     if e.size < 2:

@@ -173,3 +173,28 @@ def test_the_summary_averages_the_protocol_runs_of_each_cell() -> None:
     assert float(rows[0][5]) == pytest.approx(2.0 * (n - 1) / n, abs=1e-3)
     assert float(rows[0][6]) == pytest.approx((n - 1) / n, abs=1e-3)
     assert float(rows[1][5]) == pytest.approx(5.0 * (n - 1) / n, abs=1e-3) and rows[1][6] == "n/a"
+
+
+def test_the_initial_position_is_the_median_of_the_frames_at_rest() -> None:
+    """1 s at rest, then motion: a 1 mm error on the first compared frame alone (a blurred
+    start) offset every frame of the run by it where that frame was the reference."""
+    t_truth = np.arange(0, 8, 1 / 250)
+    x = np.where(t_truth < 1.0, 0.0, 15.0 * (1 - np.cos(t_truth - 1.0)))
+    robot_pos = np.column_stack([x + 400.0, np.zeros_like(x), np.full_like(x, 300.0)])
+    t_track = np.arange(0.2, 7.5, 1 / 30)
+    seen = np.stack([np.interp(t_track, t_truth, robot_pos[:, k]) for k in range(3)], axis=1)
+    seen += np.random.default_rng(0).normal(0.0, 0.02, seen.shape)  # tracker noise
+    first_compared = int(np.argmax(t_track >= motion_window_start(t_truth, robot_pos)))
+    seen[first_compared, 0] += 1.0
+    cam = (seen - CAL.matrix[:, 3]) @ R
+    meta = RunMeta("r", "tissue", "xyz", 30.0, "r0", 9, "classical")  # type: ignore[arg-type]
+    run = RunData(meta, t_track, cam, np.ones(len(t_track), bool), t_truth, robot_pos)
+    metrics, paths = evaluate_run(run, CAL)
+    assert metrics.mean_error_mm < 0.1
+    assert np.linalg.norm(paths.tracked_mm[0] - paths.truth_mm[0]) == pytest.approx(1.0, abs=0.1)
+
+
+def motion_window_start(t_truth: np.ndarray, p: np.ndarray) -> float:
+    """Where the comparison starts: the last log sample within 0.1 mm of the first pose."""
+    moved = np.linalg.norm(p - p[0], axis=1) > 0.1
+    return float(t_truth[int(np.argmax(moved)) - 1])
