@@ -7,12 +7,13 @@ strings the steps together the way `stereotap calibrate`, `run` and `demo` use t
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
 from lab.calibration.auto_stereo import calibrate_stereo_with_robot
 from lab.calibration.board import Board
-from lab.calibration.routine import run_camera_to_robot
+from lab.calibration.routine import _check_pose_set, _check_targets, run_camera_to_robot
 from lab.calibration.stereo import StereoCalibrationResult
 from lab.evaluation.batch import Evaluated, evaluate_loaded, load_runs
 from lab.evaluation.latency import latency_source
@@ -22,7 +23,9 @@ from lab.report.markdown import write_report
 from lab.rig import Rig
 from protocol.calibration import CameraToRobot
 from protocol.errors import ConfigError
-from protocol.poses import PoseSetSpec, make_pose_set
+from protocol.pose import Pose
+from protocol.poses import PoseSet, PoseSetSpec, make_pose_set
+from protocol.rig import SafetyLimits
 
 log = logging.getLogger(__name__)
 JOURNAL = "observations.jsonl"  # the camera-to-robot routine's poses, as observed
@@ -32,6 +35,23 @@ def _board(rig: Rig) -> Board:
     """The rig's calibration board, from its config."""
     cfg = rig.config.board
     return Board(cfg.cols, cfg.rows, cfg.square_mm)
+
+
+def calibration_pose_set(
+    spec: PoseSetSpec | None,
+    home_mm: Iterable[float],
+    safety: SafetyLimits,
+    speed_mm_s: float = 50.0,
+) -> PoseSet:
+    """The camera-to-robot pose set (the paper's 125 poses unless `spec`), centred on the rig's
+    home unless it sets its own centre. Refused (ConfigError) where the fit could not use it
+    (nothing held out, under 8 poses, training poses in a plane or a line) or a pose or the
+    speed lies outside the safety limits: a check made before the board is mounted or anything
+    moves."""
+    pose_set = make_pose_set((spec or PoseSetSpec()).centred_on(home_mm))
+    _check_pose_set(pose_set)
+    _check_targets([Pose.from_position(p) for p in pose_set.positions_mm], speed_mm_s, safety)
+    return pose_set
 
 
 def calibrate_rig(
@@ -44,15 +64,16 @@ def calibrate_rig(
     resume: bool = False,
 ) -> CameraToRobot:
     """The 125-pose camera-to-robot routine (or the pose set `poses`, centred on the rig's home
-    unless it sets its own centre); saves the fit and the stereo calibration it was made with
+    unless it sets its own centre; refused before the board is mounted or the arm moves where
+    `calibration_pose_set` refuses it); saves the fit and the stereo calibration it was made with
     (stereo.yaml) to `out_dir`, where `observations.jsonl` keeps every pose as it is observed
     (`resume` goes on from it)."""
-    spec = (poses or PoseSetSpec()).centred_on(rig.home.position_mm)
+    pose_set = calibration_pose_set(poses, rig.home.position_mm, rig.config.safety, speed_mm_s)
     board = _board(rig)
     rig.mount.mount("checkerboard")
     rig.robot.move_to(rig.home, speed_mm_s)
     result = run_camera_to_robot(
-        rig.robot, rig.camera, rig.geometry, make_pose_set(spec), settle_s, progress,
+        rig.robot, rig.camera, rig.geometry, pose_set, settle_s, progress,
         board=board, speed_mm_s=speed_mm_s, safety=rig.config.safety,
         journal=Path(out_dir) / JOURNAL, resume=resume,
     )  # fmt: skip

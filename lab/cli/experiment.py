@@ -24,6 +24,7 @@ from lab.session import (
     JOURNAL,
     calibrate_rig,
     calibrate_stereo_rig,
+    calibration_pose_set,
     evaluate_session,
     stereo_views_dir,
 )
@@ -73,6 +74,10 @@ def calibrate(
     or the pose set of --plan."""
     config = _load_rig(rig_path)
     poses = load_model(ExperimentPlan, plan_path).calibration if plan_path else None
+    try:  # refused before the rig opens: no board mounted, no motion
+        calibration_pose_set(poses, config.home_mm, config.safety)
+    except ConfigError as err:
+        raise ConfigError(f"{plan_path}: calibration: {err}" if plan_path else str(err)) from None
     creatable_dir(out)  # created by the routine once the rig is open
     journal = out / JOURNAL
     if not resume and journal.is_file() and journal.stat().st_size > 0:
