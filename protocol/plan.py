@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -18,6 +19,12 @@ def _all_phantoms() -> list[Phantom]:
 
 def _all_stages() -> list[Stage]:
     return ["z", "xy", "xyz"]
+
+
+def velocity_key(velocity_mm_s: float) -> str:
+    """A velocity as run ids write it (6 significant digits): velocities with the same key are
+    the same cell of the plan."""
+    return f"{velocity_mm_s:g}"
 
 
 class VirtualMask(BaseModel):
@@ -63,6 +70,9 @@ class DensitySweep(BaseModel):
     def _positive(cls, v: list[int]) -> list[int]:
         if not v or any(n < 1 or n > 20 for n in v):
             raise ValueError("grid sizes must be between 1 and 20")
+        repeated = sorted(n for n, count in Counter(v).items() if count > 1)
+        if repeated:
+            raise ValueError(f"grid sizes must not repeat (run ids would collide): {repeated}")
         return v
 
 
@@ -117,6 +127,12 @@ class ExperimentPlan(BaseModel):
     def _velocities(cls, v: list[float]) -> list[float]:
         if any(x <= 0 for x in v):
             raise ValueError("velocities must be positive")
+        repeated = sorted(k for k, n in Counter(velocity_key(x) for x in v).items() if n > 1)
+        if repeated:
+            raise ValueError(
+                "velocities must not repeat, as written in run ids (6 significant digits; "
+                f"run ids would collide): {', '.join(repeated)} mm/s"
+            )
         return v
 
     @field_validator("box_mm")
@@ -170,7 +186,7 @@ class ExperimentPlan(BaseModel):
                     for rep in range(self.repetitions):
                         out.append(
                             RunSpec(
-                                run_id=f"{phantom}-{stage}-v{v:g}-r{rep}",
+                                run_id=f"{phantom}-{stage}-v{velocity_key(v)}-r{rep}",
                                 phantom=phantom,
                                 trajectory=self.trajectory_spec(
                                     stage, v, rep, centre_mm, R_robot_cam
@@ -182,6 +198,7 @@ class ExperimentPlan(BaseModel):
                         )
         sweep = self.density_sweep
         if sweep.enabled:
+            sweep_v = velocity_key(sweep.velocity_mm_s)
             for rep in range(sweep.repetitions):
                 traj = self.trajectory_spec(
                     sweep.stage, sweep.velocity_mm_s, rep, centre_mm, R_robot_cam
@@ -189,8 +206,7 @@ class ExperimentPlan(BaseModel):
                 for n in sweep.grid_sizes:
                     out.append(
                         RunSpec(
-                            run_id=f"{sweep.phantom}-{sweep.stage}-v{sweep.velocity_mm_s:g}"
-                            f"-n{n}-r{rep}",
+                            run_id=f"{sweep.phantom}-{sweep.stage}-v{sweep_v}-n{n}-r{rep}",
                             phantom=sweep.phantom,
                             trajectory=traj,
                             repetition=rep,
@@ -199,4 +215,7 @@ class ExperimentPlan(BaseModel):
                             group="density",
                         )
                     )
+        repeated = sorted(i for i, n in Counter(run.run_id for run in out).items() if n > 1)
+        if repeated:  # the validators rule this out; a repeat would end a session after motion
+            raise ValueError(f"the plan gives run ids more than once: {', '.join(repeated)}")
         return out
