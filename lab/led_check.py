@@ -2,7 +2,8 @@
 
 The box flashes a pseudo-random pattern on an LED in the scope's view and stamps every edge on
 its own clock, mapped to host time. The latency is the lag at which that waveform best explains
-the LED's brightness in the left frames (`lab.latency.led_latency`). It needs no motion and no
+the LED's brightness in the left frames (`lab.latency.led_latency`), on the pairs' times (the
+mean of both eyes', as the tracker stamps them). It needs no motion and no
 calibration: the robot stays where it is. The LED's image region is taken from the rig config
 or found as the region that changes most while the pattern runs.
 """
@@ -120,7 +121,9 @@ def measure_led_latency(
     try:
         while (elapsed_s := time.monotonic() - t_start) < total_s:
             frame = camera.read(timeout_s=2.0)
-            times.append(frame.meta.t_left_s)
+            # the pair's time, which the tracker and the evaluation stamp it with (the mean of
+            # both eyes'): the latency is then the one they see, the left eye's skew included
+            times.append(frame.meta.t_s)
             small.append(_shrink(frame.left))
             if progress is not None:
                 progress(round(min(elapsed_s, total_s) * 10), round(total_s * 10), "LED pattern")

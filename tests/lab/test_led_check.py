@@ -165,6 +165,7 @@ class _FlashingScope:
         monkeypatch: pytest.MonkeyPatch,
         drift_ppm: float = 0.0,
         mapped_late=lambda t: 0.0,
+        right_skew_s: float = 0.0,
     ) -> None:
         import lab.led_check
 
@@ -181,6 +182,7 @@ class _FlashingScope:
         self.events: queue.Queue = queue.Queue()
         self.k = 0
         self.fps = 30.0
+        self.right_skew_s = right_skew_s
         monkeypatch.setattr(lab.led_check.time, "monotonic", lambda: float(self.t_frames[self.k]))
 
     def read(self, timeout_s: float | None = None) -> StereoFrame:
@@ -188,7 +190,7 @@ class _FlashingScope:
         image[16:32, 16:32] = np.uint8(np.clip(self.brightness[self.k], 0, 255))
         t_s = float(self.t_frames[self.k])
         self.k = min(self.k + 1, len(self.t_frames) - 1)
-        return StereoFrame(image, image, FrameMeta(self.k, t_s, t_s))
+        return StereoFrame(image, image, FrameMeta(self.k, t_s, t_s + self.right_skew_s))
 
     def led(self, *args: object) -> None:
         if args[0] == "PRBS":
@@ -311,3 +313,12 @@ def test_a_sound_check_has_no_problems(monkeypatch) -> None:
     scope = _FlashingScope(0.06, monkeypatch)
     result = measure_led_latency(scope, scope, duration_s=4.0)  # type: ignore[arg-type]
     assert result.problems == () and not result.doubtful
+
+
+def test_the_latency_is_measured_on_the_pair_time_the_lab_stamps_with(monkeypatch) -> None:
+    # The fit used the left frame's time, while the tracker and the evaluation stamp a pair
+    # with the mean of both eyes': with the right eye stamped 12 ms later, the latency they
+    # applied was 6 ms short of the one their stamps have.
+    scope = _FlashingScope(0.06, monkeypatch, right_skew_s=0.012)
+    result = measure_led_latency(scope, scope, duration_s=4.0)  # type: ignore[arg-type]
+    assert abs(result.latency_s - 0.066) < 0.001, result.latency_s
