@@ -33,6 +33,7 @@ class RunMetrics:
     n_valid: int
     duration_s: float
     video_latency_s: float
+    robot_speed_mm_s: float  # the robot's mean speed over the compared frames (a Z run reverses)
 
     def as_row(self) -> dict[str, float | int]:
         """The metrics as a flat mapping for results.csv."""
@@ -64,7 +65,7 @@ def compute_metrics(
         per_axis = (nan, nan, nan)
         stats = (nan, nan, nan, nan, nan)
         within = (nan, nan, nan)
-        duration = 0.0
+        duration = speed = 0.0
     else:
         ex, ey, ez = (float(v) for v in np.abs(paths.tracked_mm - paths.truth_mm).mean(axis=0))
         per_axis = (ex, ey, ez)
@@ -78,8 +79,17 @@ def compute_metrics(
         w1, w2, w4 = (float(np.mean(e <= th)) for th in THRESHOLDS_MM)
         within = (w1, w2, w4)
         duration = float(paths.t_s[-1] - paths.t_s[0])
+        travelled_mm = float(np.linalg.norm(np.diff(paths.truth_mm, axis=0), axis=1).sum())
+        speed = travelled_mm / duration if duration > 0 else 0.0
     return RunMetrics(
-        *stats, *per_axis, *within, paths.n_frames, paths.n_valid, duration, video_latency_s
+        *stats,
+        *per_axis,
+        *within,
+        paths.n_frames,
+        paths.n_valid,
+        duration,
+        video_latency_s,
+        speed,
     )
 
 

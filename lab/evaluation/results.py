@@ -27,7 +27,7 @@ def _cell(value: object) -> str:
 
 def results_csv(results: Sequence[RunResult]) -> str:
     """The CSV text, one row per run: the ID_COLUMNS (`run_id,phantom,stage,...,folder`), then
-    the metrics (`mean_error_mm,std_error_mm,...,duration_s,video_latency_s`)."""
+    the metrics (`mean_error_mm,std_error_mm,...,duration_s,video_latency_s,robot_speed_mm_s`)."""
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(COLUMNS)

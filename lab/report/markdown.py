@@ -64,16 +64,17 @@ def summary_table(results: Sequence[RunResult]) -> list[str]:
 def runs_table(results: Sequence[RunResult]) -> list[str]:
     """Every run with its headline metrics; a run that did not finish is marked."""
     lines = [
-        "| run | phantom | stage | v (mm/s) | points | backend | mean (mm) | p95 (mm) "
-        "| <=1 / 2 / 4 mm | frames compared |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| run | phantom | stage | v (mm/s) | robot mean v (mm/s) | points | backend | mean (mm) "
+        "| p95 (mm) | <=1 / 2 / 4 mm | frames compared |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         m = r.metrics
         run = r.meta.run_id if r.meta.complete else f"{r.meta.run_id} (incomplete)"
         lines.append(
             f"| {run} | {r.meta.phantom} | {r.meta.stage} | {r.meta.velocity_mm_s:g} | "
-            f"{r.meta.n_points} | {r.meta.backend} | {_fmt(m.mean_error_mm)} | "
+            f"{m.robot_speed_mm_s:.1f} | {r.meta.n_points} | {r.meta.backend} | "
+            f"{_fmt(m.mean_error_mm)} | "
             f"{_fmt(m.p95_error_mm)} | "
             f"{_share(m.within_1mm)} / {_share(m.within_2mm)} / {_share(m.within_4mm)} | "
             f"{m.n_valid}/{m.n_frames} |"
