@@ -5,12 +5,16 @@ from __future__ import annotations
 from collections import Counter
 from typing import Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from protocol.poses import PoseSetSpec
 from protocol.trajectory import Rotation, Stage, TrajectorySpec, check_box_mm
 
 Phantom = Literal["tissue", "print3d"]
+Group = Literal["protocol", "density"]
+_STAGE_CODE: dict[str, int] = {"z": 1, "xy": 2, "xyz": 3}
+_GROUP_CODE: dict[str, int] = {"protocol": 0, "density": 1}
 
 
 def _all_phantoms() -> list[Phantom]:
@@ -25,6 +29,20 @@ def velocity_key(velocity_mm_s: float) -> str:
     """A velocity as run ids write it (6 significant digits): velocities with the same key are
     the same cell of the plan."""
     return f"{velocity_mm_s:g}"
+
+
+def run_seed(
+    plan_seed: int, stage: Stage, velocity_mm_s: float, repetition: int, group: Group
+) -> int:
+    """The trajectory seed of one cell of a plan: the cell's fields mixed by a SeedSequence
+    (the velocity as run ids write it), 53 bits, so that cells do not share seeds (a chance
+    below 1e-8 for 10,000 cells, and `ExperimentPlan.runs` refuses a repeat) and a cell's
+    seed does not depend on the rest of the plan."""
+    velocity = int.from_bytes(velocity_key(velocity_mm_s).encode(), "big")
+    mixed = np.random.SeedSequence(
+        [plan_seed, _STAGE_CODE[stage], velocity, repetition, _GROUP_CODE[group]]
+    )
+    return int(mixed.generate_state(1, np.uint64)[0] >> np.uint64(11))
 
 
 class VirtualMask(BaseModel):
@@ -87,7 +105,7 @@ class RunSpec(BaseModel):
     repetition: int
     grid_size: int
     template_px: int
-    group: Literal["protocol", "density"] = "protocol"
+    group: Group = "protocol"
 
 
 class ExperimentPlan(BaseModel):
@@ -114,7 +132,7 @@ class ExperimentPlan(BaseModel):
     record_video: bool = Field(
         default=True, description="store every stereo pair losslessly (about 7 MB a 1080p pair)"
     )
-    seed: int = 0
+    seed: int = Field(default=0, ge=0, description="mixed into every run's trajectory seed")
     calibration: PoseSetSpec = Field(default_factory=PoseSetSpec)
     stage_axes: Literal["camera", "robot"] = Field(
         default="camera",
@@ -155,9 +173,11 @@ class ExperimentPlan(BaseModel):
         repetition: int,
         centre_mm: tuple[float, float, float],
         R_robot_cam: Rotation | None = None,
+        group: Group = "protocol",
     ) -> TrajectorySpec:
-        """The trajectory of one cell; three repetitions give three distinct seeds."""
-        seed = self.seed * 100_000 + round(velocity_mm_s * 10) * 10 + repetition
+        """The trajectory of one cell, seeded by `run_seed`: every stage, velocity, repetition
+        and group has its own; the phantoms run the same trajectories."""
+        seed = run_seed(self.seed, stage, velocity_mm_s, repetition, group)
         return TrajectorySpec(
             stage=stage,
             speed_mm_s=velocity_mm_s,
@@ -201,7 +221,7 @@ class ExperimentPlan(BaseModel):
             sweep_v = velocity_key(sweep.velocity_mm_s)
             for rep in range(sweep.repetitions):
                 traj = self.trajectory_spec(
-                    sweep.stage, sweep.velocity_mm_s, rep, centre_mm, R_robot_cam
+                    sweep.stage, sweep.velocity_mm_s, rep, centre_mm, R_robot_cam, "density"
                 )
                 for n in sweep.grid_sizes:
                     out.append(
@@ -218,4 +238,16 @@ class ExperimentPlan(BaseModel):
         repeated = sorted(i for i, n in Counter(run.run_id for run in out).items() if n > 1)
         if repeated:  # the validators rule this out; a repeat would end a session after motion
             raise ValueError(f"the plan gives run ids more than once: {', '.join(repeated)}")
+        cells: dict[int, set[tuple[str, str, int, str]]] = {}
+        for run in out:
+            t = run.trajectory
+            cells.setdefault(t.seed, set()).add(
+                (t.stage, velocity_key(t.speed_mm_s), run.repetition, run.group)
+            )
+        shared = sorted(seed for seed, cell in cells.items() if len(cell) > 1)
+        if shared:
+            raise ValueError(
+                f"trajectory seeds {shared} fall to more than one cell of the plan; "
+                "choose another plan seed"
+            )
         return out

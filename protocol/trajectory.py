@@ -56,7 +56,7 @@ class TrajectorySpec(BaseModel):
     box_mm: tuple[float, float, float] = (30.0, 30.0, 30.0)
     centre_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
     max_accel_mm_s2: float = Field(default=2000.0, gt=0)
-    seed: int = 0
+    seed: int = Field(default=0, ge=0)
     R_robot_cam: Rotation | None = Field(
         default=None,
         description="the camera's axes in the robot base frame (columns): the stage moves along "
