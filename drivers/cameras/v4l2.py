@@ -42,6 +42,8 @@ _MAX_PLAUSIBLE_LATENCY_S = 1.0
 _CLOCK_FRAMES = 5  # the first frames, whose buffer times decide the clock a device's frames get
 _FAILURES_BEFORE_LOST = 10
 _STOP_WAIT_S = 5.0
+SELECT_TIMEOUT_ENV = "OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT"
+SELECT_TIMEOUT_S = 1  # whole seconds, as OpenCV reads it
 
 
 @dataclass(frozen=True, slots=True)
@@ -64,7 +66,13 @@ def _fourcc_str(code: float) -> str:
 
 
 def open_capture(settings: GrabberSettings) -> cv2.VideoCapture:
-    """Open and configure a device (FOURCC, size, FPS, buffers), then check what it accepted."""
+    """Open and configure a device (FOURCC, size, FPS, buffers), then check what it accepted.
+
+    A V4L2 grab waits `OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT` seconds for a frame (default 10,
+    read once per process): unless set, it is set to `SELECT_TIMEOUT_S` before the first
+    device opens, so a grabber without signal fails its 10 grabs in about 10 s, not 100."""
+    if settings.api == cv2.CAP_V4L2:
+        os.environ.setdefault(SELECT_TIMEOUT_ENV, str(SELECT_TIMEOUT_S))
     if settings.device.startswith("/dev/") and not os.path.exists(settings.device):
         raise DeviceMissingError(f"{settings.device}: no such device (unplugged or wrong path?)")
     cap = cv2.VideoCapture(settings.device, settings.api)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from pathlib import Path
@@ -410,3 +411,21 @@ def test_another_error_in_a_capture_thread_is_a_camera_error(monkeypatch, raised
     finally:
         cam.close()
     assert info.value.__cause__ is raised
+
+
+def test_a_v4l2_grab_waits_a_bounded_time_unless_told_otherwise(monkeypatch):
+    # OpenCV's V4L2 grab waits 10 s for a frame unless told otherwise, so a grabber without
+    # signal ended the capture (10 failed grabs) after about 100 s.
+    from drivers.cameras import v4l2
+
+    name = "OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT"
+    monkeypatch.setenv(name, "")  # restored after the test
+    monkeypatch.delenv(name)
+    settings = v4l2.GrabberSettings("/dev/video-stereotap-absent", W, H, "YUYV", 30)
+    with pytest.raises(DeviceMissingError):
+        v4l2.open_capture(settings)
+    assert os.environ[name] == "1"
+    monkeypatch.setenv(name, "4")  # an operator's choice is kept
+    with pytest.raises(DeviceMissingError):
+        v4l2.open_capture(settings)
+    assert os.environ[name] == "4"
