@@ -285,10 +285,11 @@ class SyncBox:
 
     def _open_port(self) -> None:
         try:
-            self._ser = serial.Serial(
+            # a path, or a URL: spy://<path>?file=log (logs the traffic), hwgrep://<regex>
+            self._ser = serial.serial_for_url(
                 self.port, self.baudrate, timeout=0.05, write_timeout=0.5, exclusive=True
             )
-        except (serial.SerialException, OSError) as err:
+        except (serial.SerialException, OSError, ValueError) as err:
             raise SyncBoxError(f"{self.port}: cannot open the sync box ({err})") from err
         self._splitter.reset()
         self._box_seq = self._box_t_us = None

@@ -464,3 +464,17 @@ def test_events_before_a_restarts_clock_fit_are_counted(box):
         assert dev.stats.unmapped_events == 1 and dev.events.empty()
     finally:
         dev.close()
+
+
+def test_the_port_may_be_a_pyserial_url(box, tmp_path):
+    # The port was opened with serial.Serial, which takes a path only: spy:// (a log of the
+    # traffic, for the rig) and hwgrep:// (the box by its USB id) could not be used.
+    log_path = tmp_path / "spy.txt"
+    dev = SyncBox(f"spy://{box.link_path}?file={log_path}", sync_rounds=2)
+    try:
+        assert dev.request("PING").kind == "PONG"
+    finally:
+        dev.close()
+    assert "PING" in log_path.read_text()
+    with pytest.raises(SyncBoxError, match="cannot open"):
+        SyncBox("nosuchscheme://x", sync_rounds=1)
