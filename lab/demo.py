@@ -12,7 +12,7 @@ from lab.experiment import check_backends, run_plan
 from lab.led_check import measure_led_latency
 from lab.progress import Progress
 from lab.rig import open_rig
-from lab.session import calibrate_rig, evaluate_session
+from lab.session import calibrate_rig, evaluate_session, require_backend
 from protocol.io import atomic_write_text, save_model
 from protocol.plan import DensitySweep, ExperimentPlan
 from protocol.rig import RigConfig
@@ -49,8 +49,9 @@ def run_demo(
     """Measure the latency with the sync box's LED, calibrate camera-to-robot on the mock rig,
     run the plan, evaluate; returns the summary (the motion-based latency is the one applied)."""
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     rig_config = rig_config or RigConfig(rig="mock")
+    require_backend(backend, rig_config.tracking)  # before anything is written
+    out_dir.mkdir(parents=True, exist_ok=True)
     plan = demo_plan(full)
     save_model(rig_config, out_dir / "rig.yaml")
     save_model(plan, out_dir / "plan.yaml")

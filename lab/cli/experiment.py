@@ -26,6 +26,7 @@ from lab.session import (
     calibrate_stereo_rig,
     calibration_pose_set,
     evaluate_session,
+    require_backend,
     stereo_views_dir,
 )
 from protocol.calibration import CameraToRobot
@@ -159,7 +160,7 @@ def run(
     """Execute the experiment plan on the rig, then evaluate it against the robot's ground truth."""
     config = _load_rig(rig_path)
     plan = load_model(ExperimentPlan, plan_path)
-    backend = check_backend(backend or config.tracking.backend)
+    backend = require_backend(backend or config.tracking.backend, config.tracking)
     if resume:
         writable_dir(out)
     else:
@@ -198,7 +199,7 @@ def demo(
     backend: Annotated[str, typer.Option("--backend", help="tracking backend")] = "classical",
 ) -> None:
     """Calibrate and run the (reduced) protocol on the embedded mock rig; write the report."""
-    check_backend(backend)
+    require_backend(backend)  # before --out holds anything
     fresh_runs_dir(out)
     with progress_bars() as bars:
         summary = run_demo(out, full, backend, progress=bars)

@@ -15,6 +15,7 @@ from lab.evaluation.loader import find_camera_to_robot, find_run_dirs
 from lab.recording.format import MANIFEST
 from lab.recording.reader import RunReader
 from lab.recording.replay import retrack
+from lab.session import require_backend
 from protocol.errors import ConfigError
 
 CAMERA_TO_ROBOT = "camera_to_robot.json"
@@ -133,6 +134,7 @@ def replay(
 ) -> None:
     """Re-track recorded runs with BACKEND into OUT/<run>, which `stereotap evaluate OUT` reads."""
     creatable_dir(out)
+    require_backend(backend)  # the re-track's weights (default location), before OUT is made
     pairs, kept = _targets(runs, out, resume, backend)
     for target in kept:
         print(f"kept {target} (re-tracked before)")
