@@ -9,8 +9,10 @@ The offset is learned over the first pairs, then follows the median skew of the 
 that two free-running grabbers (tens of ppm apart: a frame period in some twenty minutes) keep
 pairing for hours. Where it has crept more than about half a period from the learned one, the
 nearer frame in time is the next one: the pairing slips a frame (one unpaired frame) and the offset
-goes back by a period. Creeping beyond `drift_limit_s` is logged and counted; only frames that
-find no partner at all end the capture.
+goes back by a period. Creeping beyond `drift_limit_s` is logged and counted. The capture ends
+(StereoDriftError) only where frames find no partner although the other eye had frames near them
+(a frame whose partner the other eye dropped, or lost while it was held up, does not count), where
+both eyes deliver and nothing pairs, or where the offset moves faster than clocks drift.
 """
 
 from __future__ import annotations
