@@ -3,10 +3,11 @@
 A trajectory is a chain of random waypoints inside the box. In 2D and 3D, each corner is
 replaced by a circular fillet of radius v^2 / a_max, so the path speed stays constant and the
 centripetal acceleration stays within the limit. A 1D (Z-only) path cannot turn, so it stops
-and reverses at each waypoint with a trapezoidal speed profile. Every path starts at the box
-centre at rest and ends at rest after exactly `duration_s`. The box and the stage's axes are the
-camera's where the spec gives its orientation (`R_robot_cam`, as the paper's stages mean depth
-and the image plane), else the robot base's; positions are always in the robot base frame.
+and reverses at each waypoint with a trapezoidal speed profile, ramping at 0.9 a_max. Every
+path starts at the box centre at rest and ends at rest after exactly `duration_s`. The box and
+the stage's axes are the camera's where the spec gives its orientation (`R_robot_cam`, as the
+paper's stages mean depth and the image plane), else the robot base's; positions are always in
+the robot base frame.
 """
 
 from __future__ import annotations
@@ -319,7 +320,8 @@ def generate_trajectory(spec: TrajectorySpec, rate_hz: float = 250.0) -> Traject
         cusps = np.zeros(0)
 
     # Tangential ramps in 2D/3D leave room for the centripetal part: |a| <= sqrt(0.4^2 + 0.9^2) a_max.
-    a_ramp = a if len(axes) == 1 else 0.4 * a
+    # A Z path's reversals ramp at 0.9 a_max, as its fillets would: a margin for the sampling.
+    a_ramp = 0.9 * a if len(axes) == 1 else 0.4 * a
 
     # The time to reach s_end and stop there. A stop at s_end lowers the speed only within a
     # braking distance before it (the speed is the least of the start, cusp and end ramps), so

@@ -172,3 +172,18 @@ def test_z_stops_that_cannot_make_progress_are_an_error_naming_the_path() -> Non
     )
     with pytest.raises(ValueError, match=r"z path at 50 mm/s in box \(30.0, 30.0, 0.0\)"):
         generate_trajectory(spec)
+
+
+@pytest.mark.parametrize("speed", [50.0, 80.0])
+def test_z_reversals_ramp_at_nine_tenths_of_the_limit_at_the_same_cruise_speed(
+    speed: float,
+) -> None:
+    """Reversals at exactly max_accel_mm_s2 left the motion guard only its 5 % tolerance."""
+    spec = TrajectorySpec(stage="z", speed_mm_s=speed, duration_s=10.0, seed=2)
+    traj = generate_trajectory(spec, rate_hz=250.0)
+    acc = np.abs(np.diff(traj.position_mm[:, 2], 2)) * 250.0**2
+    assert acc.max() <= 0.9 * spec.max_accel_mm_s2 * 1.001
+    assert acc.max() >= 0.85 * spec.max_accel_mm_s2  # the ramps do reach it
+    cruise = _eroded(traj.cruise, 2)
+    assert cruise.mean() > 0.6
+    assert np.allclose(np.abs(np.gradient(traj.position_mm[:, 2], traj.t_s))[cruise], speed)
