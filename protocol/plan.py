@@ -35,14 +35,15 @@ def run_seed(
     plan_seed: int, stage: Stage, velocity_mm_s: float, repetition: int, group: Group
 ) -> int:
     """The trajectory seed of one cell of a plan: the cell's fields mixed by a SeedSequence
-    (the velocity as run ids write it), 53 bits, so that cells do not share seeds (a chance
-    below 1e-8 for 10,000 cells, and `ExperimentPlan.runs` refuses a repeat) and a cell's
-    seed does not depend on the rest of the plan."""
+    (the velocity as run ids write it), 32 bits (10 digits in a run's trajectory label), so
+    that cells do not share seeds (a chance of 4e-7 for the paper's 60 cells, 1 % for 10,000;
+    `ExperimentPlan.runs` refuses a repeat) and a cell's seed does not depend on the rest of
+    the plan."""
     velocity = int.from_bytes(velocity_key(velocity_mm_s).encode(), "big")
     mixed = np.random.SeedSequence(
         [plan_seed, _STAGE_CODE[stage], velocity, repetition, _GROUP_CODE[group]]
     )
-    return int(mixed.generate_state(1, np.uint64)[0] >> np.uint64(11))
+    return int(mixed.generate_state(1, np.uint32)[0])
 
 
 class VirtualMask(BaseModel):
