@@ -19,6 +19,8 @@ from protocol.rig import RigConfig
 
 log = logging.getLogger(__name__)
 
+CAMERA_TO_ROBOT = "camera_to_robot.json"
+
 DEMO_LED_S = 6.0  # the sync box's LED check before the calibration
 
 
@@ -69,6 +71,8 @@ def run_demo(
             progress=progress("calibration") if progress else None,
         )  # fmt: skip
         t_cal = time.monotonic() - t0
+        # beside the runs too, where `stereotap evaluate OUT/runs` looks for it
+        cam_to_robot.save(out_dir / CAMERA_TO_ROBOT)
         outcomes = run_plan(
             rig, plan, out_dir, backend, progress("runs") if progress else None, cam_to_robot
         )

@@ -9,13 +9,38 @@ from typing import Annotated
 import typer
 
 from lab.cli.paths import creatable_dir, writable_dir
+from lab.cli.recording import calibrations_named_by
 from lab.evaluation.batch import load_and_evaluate
 from lab.evaluation.latency import latency_source
-from lab.evaluation.loader import find_camera_to_robot
+from lab.evaluation.loader import find_camera_to_robot, find_run_dirs
 from lab.evaluation.results import write_results_csv
 from lab.report.markdown import write_report
 from protocol.calibration import CameraToRobot
 from protocol.errors import ConfigError
+
+
+def _named_calibration(dirs: list[Path]) -> Path:
+    """The camera_to_robot.json the runs in `dirs` were recorded with (named in their
+    manifests), where there is no --calibration and none next to the runs; refused where they
+    name none, several, or one that is gone."""
+    named = calibrations_named_by(find_run_dirs(dirs))
+    if len(named) > 1:
+        raise ConfigError(
+            f"the runs were recorded with different calibrations ({', '.join(map(str, named))}); "
+            "evaluate each session apart, or pass --calibration"
+        )
+    if not named:
+        raise ConfigError(
+            "no camera_to_robot.json next to the runs or named in their manifests; pass "
+            "--calibration"
+        )
+    if not named[0].is_file():
+        raise ConfigError(
+            f"{named[0]}: the calibration the runs were recorded with is gone (none is next to "
+            "the runs); pass --calibration"
+        )
+    print(f"calibration: {named[0]} (the one the runs were recorded with)")
+    return named[0]
 
 
 def evaluate(
@@ -26,7 +51,9 @@ def evaluate(
     calibration: Annotated[
         Path | None,
         typer.Option(
-            "--calibration", help="camera_to_robot.json (default: found next to the runs)"
+            "--calibration",
+            help="camera_to_robot.json (default: the one next to the runs, else the one their "
+            "manifests name)",
         ),
     ] = None,
     latency_s: Annotated[
@@ -48,9 +75,7 @@ def evaluate(
         if not d.is_dir():
             raise ConfigError(f"{d}: {'no such folder' if not d.exists() else 'not a folder'}")
     creatable_dir(out)  # created only once there are results to write
-    cal_path = calibration or find_camera_to_robot(dirs)
-    if cal_path is None:
-        raise ConfigError("no camera_to_robot.json next to the runs; pass --calibration")
+    cal_path = calibration or find_camera_to_robot(dirs) or _named_calibration(dirs)
     cam_to_robot = CameraToRobot.load(cal_path)
     done = load_and_evaluate(dirs, cam_to_robot, latency_s, include_incomplete)
     for s in done.skipped:

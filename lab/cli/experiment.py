@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -15,6 +16,7 @@ from lab.calibration.auto_stereo import saved_views
 from lab.cli.bars import progress_bars
 from lab.cli.calibration import print_stereo_result
 from lab.cli.paths import creatable_dir, fresh_runs_dir, writable_dir, writable_file
+from lab.cli.recording import CAMERA_TO_ROBOT
 from lab.demo import run_demo
 from lab.experiment import run_plan
 from lab.led_check import MIN_SCORE, measure_led_latency
@@ -139,6 +141,16 @@ def calibrate_stereo_robot(
     print(f"views saved in {views_dir} (`stereotap calibrate-stereo --images` refits from them)")
 
 
+def _keep_calibration(calibration: Path, out: Path, resume: bool) -> None:
+    """Copy the session's camera_to_robot.json into OUT, so that `stereotap evaluate OUT/runs`
+    finds it; a resumed session keeps the copy it has (a changed transform refuses the resume)."""
+    copy = out / CAMERA_TO_ROBOT
+    if copy.exists() and (resume or copy.resolve() == calibration.resolve()):
+        return
+    writable_dir(out)
+    shutil.copyfile(calibration, copy)
+
+
 def run(
     rig_path: Annotated[Path, typer.Option("--rig", help="rig config YAML")],
     plan_path: Annotated[Path, typer.Option("--plan", help="experiment plan YAML")],
@@ -171,6 +183,7 @@ def run(
             "camera_to_robot to the camera_to_robot.json it writes"
         )
     cam_to_robot = CameraToRobot.load(config.camera_to_robot)
+    _keep_calibration(config.camera_to_robot, out, resume)
     try:
         with open_rig(config, _confirm) as rig, progress_bars() as bars:
             outcomes = run_plan(rig, plan, out, backend, bars("runs"), cam_to_robot, resume=resume)

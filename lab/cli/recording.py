@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 import sys
 from pathlib import Path
@@ -106,18 +107,29 @@ def _camera_to_robot(runs: list[Path], sources: list[Path]) -> Path | None:
         )
     if beside:
         return beside[0]
-    named = set()
-    for source in sources:
-        config = RunReader(source).manifest.config or {}
-        if isinstance(config.get("camera_to_robot"), str):
-            named.add(Path(config["camera_to_robot"]))
+    named = calibrations_named_by(sources)
     if len(named) > 1:
         print(
             f"warning: the runs were recorded with different calibrations "
-            f"({', '.join(map(str, sorted(named)))}); none is copied"
+            f"({', '.join(map(str, named))}); none is copied"
         )
         return None
     return next((p for p in named if p.is_file()), None)
+
+
+def calibrations_named_by(sources: list[Path]) -> list[Path]:
+    """The camera_to_robot.json files the runs `sources` were recorded with (their rig's, named
+    in their manifests), each once, sorted; a run whose manifest cannot be read names none."""
+    named = set()
+    for source in sources:
+        try:
+            manifest = json.loads((source / MANIFEST).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        config = manifest.get("config") if isinstance(manifest, dict) else None
+        if isinstance(config, dict) and isinstance(config.get("camera_to_robot"), str):
+            named.add(Path(config["camera_to_robot"]))
+    return sorted(named)
 
 
 def replay(
