@@ -2,15 +2,54 @@
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from lab.cli.bars import progress_bars
 from lab.cli.paths import creatable_dir
 from lab.mock_rig import render_simulated_pairs
+from protocol.errors import ConfigError
 
 FPS = 30.0
+POLL_S = 0.2  # how often the progress bar counts the pairs written
+
+
+def _earlier_render(out: Path) -> list[Path]:
+    """What an earlier render left in `out`: its frames and its stereo.yaml."""
+    if not out.is_dir():
+        return []
+    return sorted([*out.glob("left_*"), *out.glob("right_*"), *out.glob("stereo.yaml")])
+
+
+def _pairs_written(out: Path) -> int:
+    """Pairs finished so far (a pair's right image is written after its left one)."""
+    return sum(1 for _ in out.glob("right_*.png")) if out.is_dir() else 0
+
+
+def _render_with_progress(
+    out: Path, phantom: str, frames: int, blur: bool, speed_mm_s: float, seed: int
+) -> None:
+    """Render in a worker thread while a progress bar counts the pairs it has written."""
+    failure: list[BaseException] = []
+
+    def work() -> None:
+        try:
+            render_simulated_pairs(out, phantom, frames, blur, speed_mm_s, seed, FPS)
+        except BaseException as err:  # raised again in the calling thread
+            failure.append(err)
+
+    worker = threading.Thread(target=work, name="sim-render", daemon=True)  # Ctrl-C ends it
+    worker.start()
+    with progress_bars(transient=True) as bars:
+        tick = bars("pairs rendered")
+        while worker.is_alive():
+            worker.join(POLL_S)
+            tick(_pairs_written(out), frames, "")
+    if failure:
+        raise failure[0]
 
 
 def sim_render(
@@ -27,11 +66,18 @@ def sim_render(
     ] = 50.0,
     seed: Annotated[int, typer.Option("--seed")] = 0,
 ) -> None:
-    """Render frames at 30 FPS along a random XYZ trajectory around the home pose."""
+    """Render frames at 30 FPS along a random XYZ trajectory around the home pose (about 1 s a
+    pair); a folder holding an earlier render's frames or stereo.yaml is refused."""
     if phantom not in ("tissue", "print3d", "checkerboard"):
         raise typer.BadParameter("must be tissue, print3d or checkerboard", param_hint="--phantom")
     creatable_dir(out)
-    render_simulated_pairs(out, phantom, frames, blur, speed_mm_s, seed, FPS)
+    earlier = _earlier_render(out)
+    if earlier:
+        raise ConfigError(
+            f"{out}: already holds {len(earlier)} files of an earlier render (left_*, right_*, "
+            "stereo.yaml); choose a new --out or empty it (nothing is overwritten)"
+        )
+    _render_with_progress(out, phantom, frames, blur, speed_mm_s, seed)
     print(f"wrote {frames} {phantom} pairs and stereo.yaml to {out}")
 
 
