@@ -64,8 +64,9 @@ for _name in COMMAND_MODULES:
     importlib.import_module(_name).register(app)
 
 
-# What bad input, a bad path or a refused plan raises: exit 2. What a device or a missing model
-# raises (an unreachable or faulted robot, a camera without frames): exit 1.
+# What bad input, a bad path or a refused plan raises: exit 2. What a device or a model raises
+# (an unreachable or faulted robot, a camera without frames, a tracker whose weights are missing
+# or damaged): exit 1, on every command (`exit_code`).
 _INPUT_ERRORS: tuple[type[BaseException], ...] = (
     ConfigError, ValidationError, PlanRejectedError, OSError,
 )  # fmt: skip
@@ -104,7 +105,16 @@ def error_line(err: BaseException) -> str:
         )
         return f"{err.title}: {fields}"
     text = " ".join(str(err).split()) or type(err).__name__
-    return text if isinstance(err, ConfigError | OSError) else f"{type(err).__name__}: {text}"
+    plain = ConfigError | OSError | BackendUnavailableError  # messages that say what failed
+    return text if isinstance(err, plain) else f"{type(err).__name__}: {text}"
+
+
+def exit_code(err: BaseException) -> int:
+    """2 for bad input (a config, a path, a refused plan), 1 for a device or a model that fails
+    and for anything unforeseen."""
+    if isinstance(err, _DEVICE_ERRORS):
+        return 1
+    return 2 if isinstance(err, _INPUT_ERRORS) else 1
 
 
 def main() -> None:
@@ -114,12 +124,9 @@ def main() -> None:
         app()
     except Exception as err:
         log.debug("traceback", exc_info=True)
-        hint = ""
-        if isinstance(err, _INPUT_ERRORS):
-            code = 2
-        elif isinstance(err, _DEVICE_ERRORS):
-            code = 1
-        else:  # a bug or an unforeseen failure: still one line, no traceback
-            code, hint = 1, " (rerun with --verbose for the traceback)"
+        code = exit_code(err)
+        foreseen = isinstance(err, _INPUT_ERRORS + _DEVICE_ERRORS)
+        # a bug or an unforeseen failure: still one line, no traceback
+        hint = "" if foreseen else " (rerun with --verbose for the traceback)"
         print(f"error: {error_line(err)}{hint}", file=sys.stderr)
         sys.exit(code)

@@ -8,6 +8,13 @@ from typing import Annotated
 
 import typer
 
+MODEL_FAILED = 1  # the exit code of a model that fails, as on every command
+
+
+def _line(err: Exception) -> str:
+    return " ".join(str(err).split())
+
+
 weights_app = typer.Typer(help="Fetch and verify the CoTracker3 checkpoints.", no_args_is_help=True)
 
 
@@ -34,8 +41,8 @@ def download(
     try:
         _report(download_weights(directory, force=force))
     except WeightsError as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise typer.Exit(2) from None
+        print(f"error: {_line(err)}", file=sys.stderr)
+        raise typer.Exit(MODEL_FAILED) from None
 
 
 @weights_app.command("check")
@@ -48,10 +55,10 @@ def check(paths: Annotated[list[Path], typer.Argument(help="checkpoint files to 
         try:
             _report([check_weights(path)])
         except WeightsError as err:
-            print(f"error: {err}", file=sys.stderr)
+            print(f"error: {_line(err)}", file=sys.stderr)
             failed = True
     if failed:
-        raise typer.Exit(2)
+        raise typer.Exit(MODEL_FAILED)
 
 
 def register(app: typer.Typer) -> None:

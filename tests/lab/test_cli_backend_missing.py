@@ -33,7 +33,7 @@ def no_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
 
 def _assert_missing_weights(code: int, err: str, weights: Path) -> None:
     assert code == 1, err
-    assert "backend cotracker3: the online CoTracker3 weights not found: " in err
+    assert err.startswith("error: backend cotracker3: the online CoTracker3 weights not found: ")
     assert str(weights / "scaled_online.pth") in err and "stereotap weights download" in err
 
 

@@ -22,7 +22,7 @@ FIXTURE = (
 
 def test_missing_file_names_it_and_how_to_get_it(tmp_path: Path) -> None:
     result = CliRunner().invoke(app, ["weights", "check", str(tmp_path / "scaled_online.pth")])
-    assert result.exit_code == 2
+    assert result.exit_code == 1  # a model that fails, as on every command
     assert "scaled_online.pth" in result.output and "stereotap weights download" in result.output
 
 
@@ -38,5 +38,5 @@ def test_a_loadable_checkpoint_passes_and_a_truncated_one_fails(tmp_path: Path) 
     bad = tmp_path / "scaled_offline.pth"
     bad.write_bytes(FIXTURE.read_bytes()[: 1 << 20])
     result = CliRunner().invoke(app, ["weights", "check", str(good), str(bad)])
-    assert result.exit_code == 2
+    assert result.exit_code == 1
     assert "scaled_offline.pth" in result.output

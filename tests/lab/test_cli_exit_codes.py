@@ -1,0 +1,80 @@
+"""A model that fails exits 1 on every command, with one clean line (no exception class name);
+bad input exits 2. Here: the CoTracker3 backend with an empty weights folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import lab.cli.experiment as experiment_cli
+from lab.cli import error_line, exit_code
+from mocks.world.scope import paper_scope_calibration
+from protocol.errors import ConfigError
+from tracking.backends import BackendUnavailableError
+
+
+def _never(*_args, **_kw):
+    raise AssertionError("the rig must not be opened")
+
+
+@pytest.fixture
+def inputs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> dict[str, Path]:
+    empty = tmp_path / "weights"
+    empty.mkdir()
+    monkeypatch.setenv("STEREOTAP_WEIGHTS_DIR", str(empty))
+    monkeypatch.setattr(experiment_cli, "open_rig", _never)
+    image = tmp_path / "left.png"
+    cv2.imwrite(str(image), np.zeros((36, 64, 3), np.uint8))
+    points = tmp_path / "points.csv"
+    points.write_text("x,y\n10,10\n")
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    for side in ("left", "right"):
+        cv2.imwrite(str(seq / f"{side}_0.png"), np.zeros((36, 64, 3), np.uint8))
+    calib = tmp_path / "stereo.yaml"
+    paper_scope_calibration().save(calib)
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    cv2.imwrite(str(frames / "f0.png"), np.zeros((36, 64, 3), np.uint8))
+    return {"image": image, "points": points, "seq": seq, "calib": calib, "frames": frames,
+            "weights": empty, "out": tmp_path / "o"}  # fmt: skip
+
+
+def _commands(p: dict[str, Path]) -> list[list[str]]:
+    return [
+        ["stereo-match", str(p["image"]), str(p["image"]), "--points", str(p["points"]),
+         "--out", str(p["out"] / "m.csv")],
+        ["track2d", str(p["frames"]), "--points", str(p["points"]), "--out", str(p["out"] / "t.csv")],
+        ["track", str(p["seq"]), "--calib", str(p["calib"]), "--out", str(p["out"] / "t.csv")],
+        ["replay", str(p["seq"]), "--out", str(p["out"])],
+        ["demo", "--out", str(p["out"])],
+    ]  # fmt: skip
+
+
+def test_a_missing_model_exits_1_with_one_clean_line_on_every_command(
+    cli_error, inputs: dict[str, Path]
+) -> None:
+    for args in _commands(inputs):
+        code, err = cli_error(*args, "--backend", "cotracker3")
+        assert code == 1, (args[0], err)
+        assert err.startswith("error: ") and "Error:" not in err, (args[0], err)
+        assert f"{inputs['weights']}/scaled_o" in err, (args[0], err)
+        assert not inputs["out"].exists(), args[0]
+
+
+def test_bad_input_still_exits_2(cli_error, inputs: dict[str, Path]) -> None:
+    code, err = cli_error("track2d", str(inputs["frames"]), "--points",
+                          str(inputs["image"].with_name("none.csv")), "--out",
+                          str(inputs["out"] / "t.csv"))  # fmt: skip
+    assert code == 2 and "points file not found" in err
+
+
+def test_one_mapping_of_errors_to_exit_codes() -> None:
+    assert exit_code(BackendUnavailableError("no weights")) == 1
+    assert exit_code(ConfigError("bad field")) == 2
+    assert exit_code(FileNotFoundError(2, "No such file", "x")) == 2
+    assert exit_code(RuntimeError("a bug")) == 1
+    assert error_line(BackendUnavailableError("no\nweights")) == "no weights"
