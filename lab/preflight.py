@@ -14,6 +14,7 @@ from typing import Literal
 import numpy as np
 
 from drivers.cameras.errors import CameraError
+from drivers.cameras.pairing import PairingStats
 from drivers.robot import ReachCheck, RobotError
 from drivers.safety import MotionGuard, SafetyViolation
 from drivers.sync import SyncBoxError
@@ -170,17 +171,42 @@ def check_cameras(
         after.unpaired_right - before.unpaired_right
     )
     slow = rate < RATE_SHARE * camera.fps
+    timing = _timing_notes(before, after, eyes)
     h, w = first.left.shape[:2]
     return [
         Check(
             "cameras",
-            "warn" if slow or drops or unpaired else "ok",
+            "warn" if slow or drops or unpaired or timing else "ok",
             f"{rate:.1f} pairs/s (configured {camera.fps:g}), {drops} dropped and {unpaired} "
-            f"unpaired frames in {seconds:g} s; skew p95 {after.skew_p95_abs_s * 1e3:.1f} ms",
+            f"unpaired frames in {seconds:g} s; skew p95 {after.skew_p95_abs_s * 1e3:.1f} ms"
+            + "".join(f"; {note}" for note in timing),
         ),
         _stereo(rig, (w, h)),
         _exposure(last),
     ]
+
+
+def _timing_notes(before: PairingStats, after: PairingStats, eyes: tuple[str, ...]) -> list[str]:
+    """What makes the frames' times less than the grabbers' own: frames stamped on arrival
+    (since the cameras opened: the clock is decided once per device), frames dequeued over 1 s
+    after capture, and frame slips after a left/right drift (over the check)."""
+    arrival = sum(getattr(after, f"receive_stamped_{eye}") for eye in eyes)
+    stale = sum(getattr(after, f"stale_{eye}") - getattr(before, f"stale_{eye}") for eye in eyes)
+    slips = after.slips - before.slips
+    notes = []
+    if arrival:
+        notes.append(
+            f"{arrival} frames stamped on arrival (the driver's clock is not this host's "
+            "monotonic one: their times carry the host's delivery jitter)"
+        )
+    if stale:
+        notes.append(f"{stale} frames over 1 s old when dequeued (a stalled reader)")
+    if slips or after.drift_warnings:
+        notes.append(
+            f"left/right skew drifted {after.drift_s * 1e3:.1f} ms from the learned offset "
+            f"({slips} frame slips): the grabbers run on their own clocks"
+        )
+    return notes
 
 
 def _stereo(rig: Rig, size_px: tuple[int, int] | None) -> Check:

@@ -87,7 +87,7 @@ class _Reach:
 
 
 def _rig(safety: SafetyLimits, robot: object) -> SimpleNamespace:
-    return SimpleNamespace(config=SimpleNamespace(safety=safety), home=HOME, robot=robot)
+    return SimpleNamespace(config=RigConfig(rig="mock", safety=safety), home=HOME, robot=robot)
 
 
 def test_the_plan_is_refused_by_the_guard_and_checked_against_the_arms_reach() -> None:
@@ -366,3 +366,33 @@ def test_a_side_by_side_device_s_drops_are_counted_once() -> None:
     )
     cameras, *_ = check_cameras(rig, 2.0, now=lambda: clock[0])  # type: ignore[arg-type]
     assert "3 dropped" in cameras.detail  # not 6
+
+
+class _ArrivalStampedCamera(_SlowCamera):
+    """A grabber whose driver stamps on another clock, one frame dequeued late, one slip."""
+
+    def stats(self) -> PairingStats:
+        late = 1 if self.reads > 5 else 0
+        return PairingStats(
+            pairs=self.reads,
+            receive_stamped_right=7,
+            stale_left=late,
+            slips=late,
+            drift_s=0.0125,
+            drift_warnings=1,
+        )
+
+
+def test_frames_stamped_on_arrival_stale_or_slipping_are_a_warning() -> None:
+    clock = [0.0]
+    rig = SimpleNamespace(
+        camera=_ArrivalStampedCamera(clock, _frame()),
+        stereo_calibration=None,
+        config=RigConfig(rig="mock"),
+    )
+    rig.camera.fps = 15.0
+    cameras, *_ = check_cameras(rig, 2.0, now=lambda: clock[0])  # type: ignore[arg-type]
+    assert cameras.verdict == "warn"
+    assert "7 frames stamped on arrival" in cameras.detail
+    assert "1 frames over 1 s old" in cameras.detail
+    assert "drifted 12.5 ms from the learned offset (1 frame slips)" in cameras.detail
