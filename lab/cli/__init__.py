@@ -94,6 +94,12 @@ def _os_error_line(err: OSError) -> str | None:
     return f"{err.filename}: {reason}"
 
 
+def one_line(text: str) -> str:
+    """A message of several lines (a config error lists one problem a line) as one line, its
+    lines kept apart by "; "."""
+    return "; ".join(" ".join(line.split()) for line in text.splitlines() if line.strip())
+
+
 def error_line(err: BaseException) -> str:
     """One line for an error: pydantic's field list flattened, an OS error as `PATH: reason`,
     the rest as the error says."""
@@ -104,7 +110,7 @@ def error_line(err: BaseException) -> str:
             f"{'.'.join(str(k) for k in e['loc']) or err.title}: {e['msg']}" for e in err.errors()
         )
         return f"{err.title}: {fields}"
-    text = " ".join(str(err).split()) or type(err).__name__
+    text = one_line(str(err)) or type(err).__name__
     plain = ConfigError | OSError | BackendUnavailableError  # messages that say what failed
     return text if isinstance(err, plain) else f"{type(err).__name__}: {text}"
 

@@ -153,9 +153,9 @@ def read_stereo_sequence(source: Path, fps: float) -> Iterator[StereoFrame]:
 def _fail(err: Exception) -> None:
     """One error line, and the exit code of every command: 1 for a tracker that cannot be built
     (its weights missing or damaged), 2 for bad input."""
-    from lab.cli import error_line  # the package imports this module while it loads
+    from lab.cli import error_line, one_line  # the package imports this module while it loads
 
-    text = error_line(err) if isinstance(err, OSError) else " ".join(str(err).split())
+    text = error_line(err) if isinstance(err, OSError) else one_line(str(err))
     print(f"error: {text}", file=sys.stderr)  # one line: a config error lists one field a line
     raise typer.Exit(1 if isinstance(err, BackendUnavailableError) else 2)
 
@@ -228,6 +228,12 @@ def stereo_match(
         writable_file(out)
         pts = read_points_csv(points)
         left_img, right_img = read_image(left), read_image(right)
+        if left_img.shape[:2] != right_img.shape[:2]:
+            raise InputError(
+                f"{left} is {left_img.shape[1]}x{left_img.shape[0]} but {right} is "
+                f"{right_img.shape[1]}x{right_img.shape[0]}: a rectified pair has one size"
+            )
+        check_points(pts, left_img.shape, f"{points}: points")
         result = make_stereo_matcher(backend, **options).match(left_img, right_img, pts)
     except _ERRORS as err:
         _fail(err)
@@ -333,7 +339,7 @@ def track(
             )
         box = centre_template(first.left.shape, template_px)
         if points is not None:
-            query = read_points_csv(points)
+            query = check_points(read_points_csv(points), first.left.shape, f"{points}: points")
         elif trackable:
             query = trackable_points(first.left, template_mask(first.left.shape, box), grid * grid)
         else:

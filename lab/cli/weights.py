@@ -12,7 +12,9 @@ MODEL_FAILED = 1  # the exit code of a model that fails, as on every command
 
 
 def _line(err: Exception) -> str:
-    return " ".join(str(err).split())
+    from lab.cli import one_line  # the package imports this module while it loads
+
+    return one_line(str(err))
 
 
 weights_app = typer.Typer(help="Fetch and verify the CoTracker3 checkpoints.", no_args_is_help=True)

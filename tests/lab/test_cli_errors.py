@@ -75,7 +75,7 @@ def test_an_unforeseen_failure_is_still_one_line(monkeypatch, cli_error, tmp_pat
     code, err = cli_error("evaluate", str(tmp_path), "--out", str(tmp_path / "o"))
     assert (
         code == 1
-        and err == "error: RuntimeError: boom second line (rerun with --verbose for the traceback)"
+        and err == "error: RuntimeError: boom; second line (rerun with --verbose for the traceback)"
     )
 
 

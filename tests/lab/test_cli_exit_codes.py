@@ -77,4 +77,4 @@ def test_one_mapping_of_errors_to_exit_codes() -> None:
     assert exit_code(ConfigError("bad field")) == 2
     assert exit_code(FileNotFoundError(2, "No such file", "x")) == 2
     assert exit_code(RuntimeError("a bug")) == 1
-    assert error_line(BackendUnavailableError("no\nweights")) == "no weights"
+    assert error_line(BackendUnavailableError("no weights")) == "no weights"  # no class name

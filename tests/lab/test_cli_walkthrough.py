@@ -97,7 +97,7 @@ def test_track_names_a_missing_sequence_and_the_calibration_of_another_size(
     bad = tmp_path / "stereo.json"
     bad.write_text('{"image_size": [64, 36]}')  # every matrix missing: one line all the same
     code, err = cli_error("track", str(seq), "--calib", str(bad), "--out", out)
-    assert code == 2 and f"{bad}: K1: Field required {bad}: D1: Field required" in err
+    assert code == 2 and f"{bad}: K1: Field required; {bad}: D1: Field required" in err
     code, err = cli_error("track", str(seq), "--calib", str(calib), "--out", out)
     w, h = paper_scope_calibration().image_size
     assert code == 2 and err == (
