@@ -212,11 +212,18 @@ def _mock_sync_box(mount: WorldMount, stack: ExitStack) -> SyncBox:
 
 
 def render_simulated_pairs(
-    out: Path, phantom: str, frames: int, blur: bool, speed_mm_s: float, seed: int, fps: float
+    out: Path,
+    phantom: str,
+    frames: int,
+    blur: bool,
+    speed_mm_s: float,
+    seed: int,
+    fps: float,
+    on_pair: Callable[[int], None] | None = None,
 ) -> None:
     """Write `frames` simulated pairs (left_NNN.png / right_NNN.png, from t = 0.5 s at `fps`)
     along a random xyz path at `speed_mm_s` about the home pose (still at 0), and the scope's
-    calibration (stereo.yaml), into `out`."""
+    calibration (stereo.yaml), into `out`; `on_pair(n)` after the n-th pair is written."""
     world = StereoWorld(WorldConfig(phantom=phantom, seed=seed, blur=blur))  # type: ignore[arg-type]
     home = world.home_pose
     path = None
@@ -234,4 +241,6 @@ def render_simulated_pairs(
         left, right = world.render(pose_at, 0.5 + i / fps)
         cv2.imwrite(str(out / f"left_{i:03d}.png"), left)
         cv2.imwrite(str(out / f"right_{i:03d}.png"), right)
+        if on_pair is not None:
+            on_pair(i + 1)
     world.calibration.save(out / "stereo.yaml")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from lab.calibration.auto_stereo import calibrate_stereo_with_robot
 from lab.calibration.board import Board
-from lab.calibration.routine import _check_pose_set, _check_targets, run_camera_to_robot
+from lab.calibration.routine import check_pose_set, check_targets, run_camera_to_robot
 from lab.calibration.stereo import StereoCalibrationResult
 from lab.evaluation.batch import Evaluated, evaluate_loaded, load_runs
 from lab.evaluation.latency import latency_source
@@ -82,8 +82,8 @@ def calibration_pose_set(
     speed lies outside the safety limits: a check made before the board is mounted or anything
     moves."""
     pose_set = make_pose_set((spec or PoseSetSpec()).centred_on(home_mm))
-    _check_pose_set(pose_set)
-    _check_targets([Pose.from_position(p) for p in pose_set.positions_mm], speed_mm_s, safety)
+    check_pose_set(pose_set)
+    check_targets([Pose.from_position(p) for p in pose_set.positions_mm], speed_mm_s, safety)
     return pose_set
 
 

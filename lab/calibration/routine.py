@@ -378,7 +378,7 @@ def fit_observations(
     )
 
 
-def _check_targets(poses: Sequence[Pose], speed_mm_s: float, safety: SafetyLimits | None) -> None:
+def check_targets(poses: Sequence[Pose], speed_mm_s: float, safety: SafetyLimits | None) -> None:
     if safety is None:
         return
     outside = [i for i, p in enumerate(poses) if not safety.contains(p.position)]
@@ -391,7 +391,7 @@ def _check_targets(poses: Sequence[Pose], speed_mm_s: float, safety: SafetyLimit
         raise ConfigError(f"speed {speed_mm_s} mm/s exceeds safety.max_speed_mm_s")
 
 
-def _check_pose_set(pose_set: PoseSet) -> None:
+def check_pose_set(pose_set: PoseSet) -> None:
     """Refuse, before any motion, a pose set whose fit could not be made or tested: no held-out
     pose, too few training poses, or training poses that do not span all three axes."""
     n_train, n_held = len(pose_set.train), len(pose_set.held_out)
@@ -435,7 +435,7 @@ def run_camera_to_robot(
 ) -> CameraToRobotResult:
     """Visit every pose, observe the board, fit affine and rigid T_robot_cam (see CameraToRobotResult).
 
-    A pose set the fit cannot use (`_check_pose_set`) or the robot cannot visit is refused
+    A pose set the fit cannot use (`check_pose_set`) or the robot cannot visit is refused
     before any motion. Each observation is appended to `journal` (JSON lines) as it is made;
     with `resume`, the poses it holds with the board are not visited again, except one or two
     observed again first to check that the scope and board have not moved (`_check_unmoved`).
@@ -447,8 +447,8 @@ def run_camera_to_robot(
     """
     start = robot.current_pose().pose
     poses = [start.with_position(p) for p in pose_set.positions_mm]
-    _check_targets(poses, speed_mm_s, safety)
-    _check_pose_set(pose_set)
+    check_targets(poses, speed_mm_s, safety)
+    check_pose_set(pose_set)
     setup = setup_key(geometry, board)
     done = read_journal(journal, pose_set, setup) if journal is not None and resume else {}
     _check_resumed_orientation(done, start)

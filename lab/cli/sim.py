@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import threading
 from pathlib import Path
 from typing import Annotated
 
@@ -14,7 +13,6 @@ from lab.mock_rig import render_simulated_pairs
 from protocol.errors import ConfigError
 
 FPS = 30.0
-POLL_S = 0.2  # how often the progress bar counts the pairs written
 
 
 def _earlier_render(out: Path) -> list[Path]:
@@ -24,32 +22,15 @@ def _earlier_render(out: Path) -> list[Path]:
     return sorted([*out.glob("left_*"), *out.glob("right_*"), *out.glob("stereo.yaml")])
 
 
-def _pairs_written(out: Path) -> int:
-    """Pairs finished so far (a pair's right image is written after its left one)."""
-    return sum(1 for _ in out.glob("right_*.png")) if out.is_dir() else 0
-
-
 def _render_with_progress(
     out: Path, phantom: str, frames: int, blur: bool, speed_mm_s: float, seed: int
 ) -> None:
-    """Render in a worker thread while a progress bar counts the pairs it has written."""
-    failure: list[BaseException] = []
-
-    def work() -> None:
-        try:
-            render_simulated_pairs(out, phantom, frames, blur, speed_mm_s, seed, FPS)
-        except BaseException as err:  # raised again in the calling thread
-            failure.append(err)
-
-    worker = threading.Thread(target=work, name="sim-render", daemon=True)  # Ctrl-C ends it
-    worker.start()
+    """Render with a progress bar of the pairs written."""
     with progress_bars(transient=True) as bars:
         tick = bars("pairs rendered")
-        while worker.is_alive():
-            worker.join(POLL_S)
-            tick(_pairs_written(out), frames, "")
-    if failure:
-        raise failure[0]
+        render_simulated_pairs(
+            out, phantom, frames, blur, speed_mm_s, seed, FPS, on_pair=lambda n: tick(n, frames, "")
+        )
 
 
 def sim_render(
