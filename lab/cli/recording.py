@@ -18,7 +18,6 @@ from lab.recording.reader import RunReader
 from lab.recording.replay import retrack
 from lab.session import require_backend
 from protocol.errors import ConfigError
-from tracking.backends import BackendUnavailableError
 
 CAMERA_TO_ROBOT = "camera_to_robot.json"
 
@@ -164,10 +163,6 @@ def replay(
             with progress_bars(transient=True) as bars:
                 label = f"{source.name} ({k}/{len(pairs)}): pairs re-tracked"
                 samples = retrack(source, backend, target, progress=bars(label))
-        except ConfigError as err:
-            if isinstance(err.__cause__, BackendUnavailableError):  # a model that fails: exit 1
-                raise BackendUnavailableError(str(err)) from err
-            raise
         except KeyboardInterrupt:
             print(
                 f"interrupted: {target} is left aborted; the same command with --resume keeps "

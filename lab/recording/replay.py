@@ -123,7 +123,9 @@ def build_tracker(backend: str, geometry: StereoGeometry | None) -> tuple[FrameT
     try:
         tracker, matcher = make_point_tracker(backend), make_stereo_matcher(backend)
         return Tracker3D(geometry, tracker, matcher), built_backend_name(tracker, matcher)
-    except (ValueError, BackendUnavailableError) as err:
+    except BackendUnavailableError as err:  # a model that fails, not bad input: kept apart
+        raise BackendUnavailableError(f"--backend {backend}: {err}") from err
+    except ValueError as err:
         raise ConfigError(f"--backend {backend}: {err}") from err
 
 

@@ -45,7 +45,7 @@ def key(samples):
     return [(s.frame_seq, s.t_s, s.position_mm, s.n_inliers, s.n_points) for s in samples]
 
 
-def test_world_recording_replays_to_identical_tracks_and_evaluates(tmp_path):
+def test_world_recording_replays_to_identical_tracks_and_evaluates(tmp_path, monkeypatch):
     world = StereoWorld(WorldConfig(blur=False))
     source = HomeOrientedSource(world, t0_s=50.0)
     cam = MockStereoCamera(
@@ -128,6 +128,11 @@ def test_world_recording_replays_to_identical_tracks_and_evaluates(tmp_path):
     resume = ["replay", str(run), "--out", str(out), "--resume"]
     kept = CliRunner().invoke(app, [*resume, "--backend", "classical"])
     assert kept.exit_code == 0 and f"kept {out / 'RUN-1'}" in kept.output
+    weights = tmp_path / "weights"  # there (as files), so that the backend passes its check
+    weights.mkdir()
+    for kind in ("online", "offline"):
+        (weights / f"scaled_{kind}.pth").write_bytes(b"")
+    monkeypatch.setenv("STEREOTAP_WEIGHTS_DIR", str(weights))
     other = CliRunner().invoke(app, [*resume, "--backend", "cotracker3"])
     assert "re-tracked with --backend classical, not cotracker3" in str(other.exception)
     manifest = out / "RUN-1" / "manifest.json"
