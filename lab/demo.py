@@ -91,6 +91,8 @@ def run_demo(
         else {"mean": held.mean_mm, "std": held.std_mm, "n": held.n},
         "video_latency_ms": evaluation.latency_s * 1e3,
         "led_latency_ms": led.latency_s * 1e3,
+        "led_doubtful": led.doubtful,  # a loose fit, the scan's edge or sync-box lines lost
+        "led_problems": list(led.problems),
         "calibration_s": t_cal,
         "runs_s": t_runs,
         "report": str(evaluation.report),

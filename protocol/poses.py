@@ -25,7 +25,7 @@ class PoseSetSpec(BaseModel):
     size_mm: tuple[float, float, float] = (25.0, 25.0, 25.0)
     counts: tuple[int, int, int] = (5, 5, 5)
     held_out_fraction: float = Field(default=0.2, ge=0.0, lt=1.0)
-    seed: int = 0
+    seed: int = Field(default=0, ge=0)
 
     @model_validator(mode="before")
     @classmethod

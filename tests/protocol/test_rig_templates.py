@@ -6,7 +6,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 import yaml
+from pydantic import ValidationError
 
 from lab.demo import demo_plan
 from protocol.io import load_model, save_model
@@ -68,3 +70,8 @@ def test_a_pose_set_centre_a_file_sets_is_kept(tmp_path: Path) -> None:
     saved = yaml.safe_load((tmp_path / "saved.yaml").read_text())
     assert saved["calibration"]["centre_mm"] == [410.0, 5.0, 320.0]
     assert PoseSetSpec(centre_mm=None).centred_on((1.0, 2.0, 3.0)).centre_mm == (1.0, 2.0, 3.0)  # type: ignore[arg-type]
+
+
+def test_a_negative_pose_set_seed_is_refused_naming_the_field() -> None:
+    with pytest.raises(ValidationError, match="seed"):
+        PoseSetSpec(seed=-1)
