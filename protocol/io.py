@@ -25,6 +25,14 @@ def describe_validation_error(err: ValidationError, source: str) -> str:
     return "\n".join(lines)
 
 
+def null_as_unset(data: object, field: str) -> object:
+    """A model's input with `field: null` left out, so that null means "not set" (the field's
+    default or a value derived from other fields) rather than None."""
+    if isinstance(data, dict) and field in data and data[field] is None:
+        return {k: v for k, v in data.items() if k != field}
+    return data
+
+
 def model_from_mapping(model: type[M], data: object, source: str) -> M:
     """Validate plain data into `model`, raising ConfigError naming `source` and the field path."""
     try:

@@ -8,6 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_serializer, model_validator
 
+from protocol.io import null_as_unset
+
 
 class PoseSetSpec(BaseModel):
     """A grid of positions (robot base frame, mm) for the checkerboard to visit.
@@ -31,9 +33,7 @@ class PoseSetSpec(BaseModel):
     @classmethod
     def _null_centre(cls, data: object) -> object:
         """`centre_mm: null` is the same as leaving it out: the rig's home."""
-        if isinstance(data, dict) and "centre_mm" in data and data["centre_mm"] is None:
-            return {k: v for k, v in data.items() if k != "centre_mm"}
-        return data
+        return null_as_unset(data, "centre_mm")
 
     @field_serializer("centre_mm")
     def _dump_centre(

@@ -19,7 +19,7 @@ from pydantic import (
 )
 
 from protocol.errors import ConfigError
-from protocol.io import load_model
+from protocol.io import load_model, null_as_unset
 
 RigKind = Literal["mock", "abb", "ur", "ur-mock"]
 MOCK_KINDS: tuple[str, ...] = ("mock", "ur-mock")
@@ -122,9 +122,7 @@ class RobotConfig(StrictModel):
     @classmethod
     def _null_port(cls, data: object) -> object:
         """`rws_port: null` is the same as leaving it out: the port of the RWS version."""
-        if isinstance(data, dict) and "rws_port" in data and data["rws_port"] is None:
-            return {k: v for k, v in data.items() if k != "rws_port"}
-        return data
+        return null_as_unset(data, "rws_port")
 
     @model_validator(mode="after")
     def _version_port(self) -> RobotConfig:
