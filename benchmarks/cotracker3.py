@@ -175,7 +175,8 @@ def compare_with_reference(args, online, offline, video, queries, pair, exact_ou
             times.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)
     steady = statistics.median(times[1:])
-    diff = (coords - exact_out[0]).abs().max().item()
+    # the reference returns the whole history, this implementation the last window
+    diff = (coords[:, -exact_out[0].shape[1] :] - exact_out[0]).abs().max().item()
     print(
         f"online REFERENCE: first window {times[0]:.2f} s; later windows median {steady:.2f} s "
         f"({STEP / steady:.2f} new frames/s); all {[round(t, 2) for t in times]}; process CPU "

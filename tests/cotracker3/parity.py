@@ -26,3 +26,12 @@ def assert_tracks(coords, vis, conf, case, prefix, coord_tol=COORD_TOL_PX, prob_
     assert dc <= coord_tol, f"{prefix}coords max diff {dc:.3g} px"
     assert dv <= prob_tol, f"{prefix}vis max diff {dv:.3g}"
     assert df <= prob_tol, f"{prefix}conf max diff {df:.3g}"
+
+
+def stitch(history: tuple[torch.Tensor, ...] | None, window: tuple[torch.Tensor, ...], start: int):
+    """The whole history after a window: frames before ``start`` (final) from ``history``,
+    the rest from the window's outputs, which begin at frame ``start``."""
+    if history is None:
+        assert start == 0
+        return tuple(window)
+    return tuple(torch.cat([h[:, :start], w], dim=1) for h, w in zip(history, window, strict=True))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -76,6 +78,48 @@ def test_every_frame_mode(small_online) -> None:
     for f in frames[1:]:
         windowed.update(f)
     assert committed is not None and torch.equal(committed, small_online.state.coords)
+
+
+def test_online_state_stays_bounded(small_online) -> None:
+    """Over a long stream the state holds the 8 overlap frames only, each call returns its
+    own window, and a model given a copy of the state mid-stream continues identically
+    (nothing from earlier frames is needed)."""
+    g = torch.Generator().manual_seed(1)
+    video = torch.rand(1, 8 * 20 + 8, 3, *SMALL, generator=g) * 255
+    queries = torch.tensor([[[0.0, 10.0, 10.0], [37.0, 30.0, 20.0], [150.0, 40.0, 25.0]]])
+    small_online.init_video_online_processing()
+    twin = CoTracker3Online(model_resolution=SMALL, num_virtual_tracks=FEW).eval()
+    twin.load_state_dict(small_online.state_dict())
+    with torch.no_grad():
+        for k in range(20):
+            if k == 12:
+                twin.state = copy.deepcopy(small_online.state)
+            chunk = video[:, 8 * k : 8 * k + 16]
+            coords, vis, conf = small_online(chunk, queries, iters=1)
+            st = small_online.state
+            assert coords.shape == (1, 16, 3, 2) and vis.shape == conf.shape == (1, 16, 3)
+            assert st.ind == 8 * (k + 1)
+            assert st.coords is not None and st.vis is not None and st.conf is not None
+            assert st.coords.shape[1] == st.vis.shape[1] == st.conf.shape[1] == 8
+            assert st.cache.frames is not None and st.cache.frames.shape[1] == 16
+            if k >= 12:
+                for a, b in zip((coords, vis, conf), twin(chunk, queries, iters=1), strict=True):
+                    assert torch.equal(a, b)
+
+
+def test_tracker_reports_only_new_frames(small_online) -> None:
+    """The tracker converts the new frames only: its latest prediction is one window."""
+    tracker = CoTrackerOnlineTracker(small_online)
+    frames = _frames(8 * 5 + 3)
+    tracker.initialize(frames[0], PTS)
+    reported = []
+    for f in frames[1:]:
+        reported += [r.frame_index for r in tracker.update(f)]
+        if tracker._last is not None:
+            assert tracker._last.tracks.shape[1] == 16
+            assert tracker._last.first_frame == tracker.predictor.next_frame - 8
+    reported += [r.frame_index for r in tracker.flush()]
+    assert reported == list(range(1, len(frames)))
 
 
 def test_frame_conversion() -> None:

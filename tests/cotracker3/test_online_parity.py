@@ -7,21 +7,25 @@ import torch
 
 from tracking.cotracker3.online import CoTracker3Online
 
-from .parity import assert_tracks
+from .parity import assert_tracks, stitch
 
 
 def run_windows(
     model: CoTracker3Online, case, query_key: str, iters: int | None = None
 ) -> list[tuple[torch.Tensor, ...]]:
-    """Feed the fixture's chunks the way the reference online predictor does."""
+    """Feed the fixture's chunks the way the reference online predictor does; the whole
+    history after each window (what the reference returns), stitched from the windows."""
     video = torch.from_numpy(case["video"])
     queries = torch.from_numpy(case[query_key])
     model.init_video_online_processing()
+    history, out = None, []
     with torch.no_grad():
-        return [
-            model(video[:, a:b], queries, iters=iters or int(case["iters"]))
-            for a, b in zip(case["chunk_start"], case["chunk_end"], strict=True)
-        ]
+        for a, b in zip(case["chunk_start"], case["chunk_end"], strict=True):
+            window = model(video[:, a:b], queries, iters=iters or int(case["iters"]))
+            assert window[0].shape[1] == b - a
+            history = stitch(history, window, int(a))
+            out.append(history)
+    return out
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ from tracking.cotracker3.predictor import (
     resize_video,
 )
 
-from .parity import COORD_TOL_PX, PROB_TOL, max_diff
+from .parity import COORD_TOL_PX, PROB_TOL, max_diff, stitch
 
 N_QUERIES = 9
 SUPPORT_COORD_TOL_PX = 5e-4
@@ -50,14 +50,27 @@ def test_offline_predictor(offline_model: CoTracker3Offline, predictor_case) -> 
     assert max_diff(pred.conf, predictor_case["off_model_conf"][:, :, :N_QUERIES]) <= PROB_TOL
 
 
-def _check_model_outputs(model: CoTracker3Online, case, prefix: str, k: int) -> None:
+class _RawHistory:
+    """Records the model's raw outputs (all tracks, model pixels) window by window, stitched
+    into the whole history as the reference returns it."""
+
+    def __init__(self, model: CoTracker3Online) -> None:
+        self.history: tuple[torch.Tensor, ...] | None = None
+        self.step = model.step
+        self.handle = model.register_forward_hook(self._record)
+
+    def _record(self, model: CoTracker3Online, _inputs, outputs) -> None:
+        start = model.state.ind - self.step  # the hook runs after the state has advanced
+        self.history = stitch(self.history, outputs, start)
+
+
+def _check_model_outputs(raw: _RawHistory, case, prefix: str, k: int) -> None:
     """The raw model history after window k: query-track probabilities, support tracks.
 
     (Query-track coordinates are checked as tracks, in the caller's pixels.)
     """
-    st = model.state
-    assert st.coords is not None and st.vis is not None and st.conf is not None
-    outputs = {"coords": st.coords, "vis": torch.sigmoid(st.vis), "conf": torch.sigmoid(st.conf)}
+    assert raw.history is not None
+    outputs = dict(zip(("coords", "vis", "conf"), raw.history, strict=True))
     for name, value in outputs.items():
         ref = case[f"{prefix}w{k}_model_{name}"]
         if name != "coords":
@@ -77,12 +90,19 @@ def test_online_predictor_with_support_grid(online_model: CoTracker3Online, pred
     assert predictor.queries is not None
     assert max_diff(predictor.queries, case["onsg_model_queries"]) <= 1e-4
     video = torch.from_numpy(case["video"])
-    for k, (a, b) in enumerate(zip(case["on_chunk_start"], case["on_chunk_end"], strict=True)):
-        assert predictor.next_frame == a
-        pred = predictor.step(video[:, a:b])
-        assert max_diff(pred.tracks, case[f"onsg_w{k}_tracks"]) <= COORD_TOL_PX
-        assert np.array_equal(pred.visible.numpy(), case[f"onsg_w{k}_visible"])
-        _check_model_outputs(online_model, case, "onsg_", k)
+    raw = _RawHistory(online_model)
+    history = None
+    try:
+        for k, (a, b) in enumerate(zip(case["on_chunk_start"], case["on_chunk_end"], strict=True)):
+            assert predictor.next_frame == a
+            pred = predictor.step(video[:, a:b])
+            assert pred.first_frame == a and pred.tracks.shape[1] == b - a
+            history = stitch(history, (pred.tracks, pred.visible), int(a))
+            assert max_diff(history[0], case[f"onsg_w{k}_tracks"]) <= COORD_TOL_PX
+            assert np.array_equal(history[1].numpy(), case[f"onsg_w{k}_visible"])
+            _check_model_outputs(raw, case, "onsg_", k)
+    finally:
+        raw.handle.remove()
 
 
 @pytest.fixture(scope="module")
@@ -95,15 +115,19 @@ def tracked_stream(online_model: CoTracker3Online, predictor_case):
     ]
     tracker = CoTrackerOnlineTracker(online_model)
     pts = predictor_case["queries"][0, :, 1:].astype(np.float64)
-    first = tracker.initialize(frames[0], pts)
-    per_update = [tracker.update(f) for f in frames[1:]]
-    tail = tracker.flush()
-    return tracker, first, per_update, tail
+    raw = _RawHistory(online_model)
+    try:
+        first = tracker.initialize(frames[0], pts)
+        per_update = [tracker.update(f) for f in frames[1:]]
+        tail = tracker.flush()
+    finally:
+        raw.handle.remove()
+    return tracker, first, per_update, tail, raw
 
 
 def test_online_predictor_through_tracker(online_model, tracked_stream, predictor_case) -> None:
     """Windows (0,16), (8,24) and the tail (16,28): the reference predictor's calls."""
-    tracker, first, per_update, tail = tracked_stream
+    tracker, first, per_update, tail, raw = tracked_stream
     results = [r for batch in per_update for r in batch] + tail
     assert [r.frame_index for r in results] == list(range(1, 28))
     tracks = np.stack([first.points_xy] + [r.points_xy for r in results])
@@ -111,12 +135,12 @@ def test_online_predictor_through_tracker(online_model, tracked_stream, predicto
     assert np.abs(tracks[1:] - ref[1:]).max() <= COORD_TOL_PX
     assert np.abs(tracks[0] - predictor_case["queries"][0, :, 1:]).max() == 0
     assert not any(r.visible.any() for r in results)  # vis * conf stays below 0.6 here
-    _check_model_outputs(online_model, predictor_case, "on_", 2)
+    _check_model_outputs(raw, predictor_case, "on_", 2)
 
 
 def test_tracker_emits_with_window_latency(tracked_stream) -> None:
     """Frames 1-7 final at frame 15, 8-15 at frame 23, the rest on flush."""
-    tracker, _, per_update, tail = tracked_stream
+    tracker, _, per_update, tail, _ = tracked_stream
     assert tracker.latency_frames == 15
     emitted_at = {r.frame_index: i + 1 for i, batch in enumerate(per_update) for r in batch}
     assert {f: emitted_at[f] for f in (1, 7, 8, 15)} == {1: 15, 7: 15, 8: 23, 15: 23}

@@ -155,20 +155,24 @@ class CoTrackerOnlineTracker:
     def _speculate(self) -> list[TrackResult]:
         """Estimate the newest frame with a throw-away window (every_frame mode)."""
         saved = replace(self.model.state)  # the model replaces, never mutates, its tensors
-        if self._last is None or self._count > self._last.tracks.shape[1]:
+        last = self._last
+        if last is None or self._count > last.first_frame + last.tracks.shape[1]:
             self._run(self._count)
             # Keep the feature cache (bit-identical reuse), discard the rest of the state.
             self.model.state = replace(saved, cache=self.model.state.cache)
         return self._results(self._count)
 
     def _results(self, end: int) -> list[TrackResult]:
-        """Report frames [_emitted, end) from the latest prediction."""
-        assert self._last is not None
-        tracks = self._last.tracks[0].cpu().double().numpy()
-        score = (self._last.vis[0] * self._last.conf[0]).cpu().double().numpy()
+        """Report frames [_emitted, end) from the latest prediction (which holds them all)."""
+        last = self._last
+        assert last is not None and last.first_frame <= self._emitted
+        a, b = self._emitted - last.first_frame, end - last.first_frame
+        assert b <= last.tracks.shape[1]
+        tracks = last.tracks[0, a:b].cpu().double().numpy()
+        score = (last.vis[0, a:b] * last.conf[0, a:b]).cpu().double().numpy()
         out = [
-            TrackResult(f, tracks[f].copy(), score[f] > ONLINE_VIS_THRESHOLD, score[f].copy())
-            for f in range(self._emitted, end)
+            TrackResult(f, tracks[i].copy(), score[i] > ONLINE_VIS_THRESHOLD, score[i].copy())
+            for i, f in enumerate(range(self._emitted, end))
         ]
         self._emitted = max(self._emitted, end)
         return out

@@ -34,9 +34,12 @@ class OnlineState:
 
     ind: int = 0  # absolute index of the current window's first frame
     support: list[Tensor] | None = None  # accumulated query support patches per level
-    coords: Tensor | None = None  # (B, L, N, 2) history in input pixels
-    vis: Tensor | None = None  # (B, L, N) logits
-    conf: Tensor | None = None  # (B, L, N) logits
+    # The previous window's estimates of frames [ind, ind + 8), all the next window reads
+    # (frames before ``ind`` are final and were returned; none are kept, so the state does
+    # not grow with the stream):
+    coords: Tensor | None = None  # (B, 8, N, 2) in input pixels
+    vis: Tensor | None = None  # (B, 8, N) logits
+    conf: Tensor | None = None  # (B, 8, N) logits
     cache: _FeatureCache = field(default_factory=_FeatureCache)
 
 
@@ -44,7 +47,8 @@ class CoTracker3Online(CoTracker3Base):
     """Causal sliding-window tracker (``scaled_online.pth``, window_len 16, step 8).
 
     Call :meth:`init_video_online_processing`, then ``forward`` with frames
-    ``[ind, ind + 16)`` each time 8 new frames have arrived (``ind`` = ``state.ind``).
+    ``[ind, ind + 16)`` each time 8 new frames have arrived (``ind`` = ``state.ind``). Each
+    call returns its window's frames; the first 8 of them (all, on the last call) are final.
     With ``cache_features`` (default) the encoder features of frames the previous window
     already encoded are reused when the frame is bit-identical; with one frame per encoder
     call (``encoder_batch`` = 1, the default) the outputs are unchanged, bit for bit.
@@ -83,8 +87,9 @@ class CoTracker3Online(CoTracker3Base):
         """Process one chunk (B, T<=16, 3, H, W) RGB 0..255 of frames starting at ``state.ind``.
 
         queries (B, N, 3) rows (t, x, y) in input pixels, the same tensor on every call.
-        Returns the whole history so far: coords (B, L, N, 2) px, vis and conf (B, L, N)
-        probabilities, where L = ind + T; frames before ``ind`` are final.
+        Returns the window's frames ``[ind, ind + T)``: coords (B, T, N, 2) px, vis and conf
+        (B, T, N) probabilities. Frames ``[ind, ind + 8)`` are final (the next window starts
+        at ``ind + 8``); the rest are re-estimated by the next call, if there is one.
         """
         self.check_input(video)
         st = self.state
@@ -114,30 +119,26 @@ class CoTracker3Online(CoTracker3Base):
         coords = xy[:, None].expand(B, S, N, 2)
         vis = xy.new_zeros(B, S, N)
         conf = xy.new_zeros(B, S, N)
-        if st.coords is None or st.vis is None or st.conf is None:
-            hist_coords = xy.new_zeros(B, T, N, 2)
-            hist_vis = xy.new_zeros(B, T, N)
-            hist_conf = xy.new_zeros(B, T, N)
-        else:
-            grow = min(step, T - step)
-            hist_coords = torch.cat([st.coords, st.coords.new_zeros(B, grow, N, 2)], dim=1)
-            hist_vis = torch.cat([st.vis, st.vis.new_zeros(B, grow, N)], dim=1)
-            hist_conf = torch.cat([st.conf, st.conf.new_zeros(B, grow, N)], dim=1)
+        if st.coords is not None and st.vis is not None and st.conf is not None:
+            # Tracks whose query frame lies in the overlap start from the previous estimates
+            # of the overlap frames, the last one repeated over the new frames.
             overlap = S - step
             carry = (frames < st.ind + overlap)[:, None, :]
 
             def previous(h: Tensor) -> Tensor:
-                prev = h[:, st.ind : st.ind + overlap]
+                prev = h[:, :overlap]
                 return torch.cat([prev, prev[:, -1:].expand(-1, step, *prev.shape[2:])], dim=1)
 
-            coords = torch.where(carry[..., None], previous(hist_coords) / self.stride, coords)
-            vis = torch.where(carry, previous(hist_vis), vis)
-            conf = torch.where(carry, previous(hist_conf), conf)
+            coords = torch.where(carry[..., None], previous(st.coords) / self.stride, coords)
+            vis = torch.where(carry, previous(st.vis), vis)
+            conf = torch.where(carry, previous(st.conf), conf)
 
         coords, vis, conf = self.refine(pyramid, window_support, coords, vis, conf, iters)
-        hist_coords[:, st.ind : st.ind + S] = coords[:, :T] * float(self.stride)
-        hist_vis[:, st.ind : st.ind + S] = vis[:, :T]
-        hist_conf[:, st.ind : st.ind + S] = conf[:, :T]
-        st.coords, st.vis, st.conf = hist_coords, hist_vis, hist_conf
+        out_coords = coords[:, :T] * float(self.stride)
+        out_vis, out_conf = vis[:, :T], conf[:, :T]
+        # Keep only what the next window reads (copies, so the window's tensors can go).
+        st.coords = out_coords[:, step:].clone()
+        st.vis = out_vis[:, step:].clone()
+        st.conf = out_conf[:, step:].clone()
         st.ind += step
-        return hist_coords, torch.sigmoid(hist_vis), torch.sigmoid(hist_conf)
+        return out_coords, torch.sigmoid(out_vis), torch.sigmoid(out_conf)

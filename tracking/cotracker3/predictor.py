@@ -20,12 +20,14 @@ PREDICTOR_ITERS = 6
 
 
 class Prediction(NamedTuple):
-    """Tracks in input-video pixels (B, T, N, 2), visibility flags and probabilities (B, T, N)."""
+    """Tracks in input-video pixels (B, T, N, 2), visibility flags and probabilities (B, T, N)
+    of frames ``[first_frame, first_frame + T)``."""
 
     tracks: Tensor
     visible: Tensor
     vis: Tensor
     conf: Tensor
+    first_frame: int = 0
 
 
 def grid_points(size: int, extent: tuple[int, int], device: torch.device | None = None) -> Tensor:
@@ -156,7 +158,8 @@ class OnlinePredictor(_Predictor):
     """Streams a video through :class:`CoTracker3Online`, 8 new frames per call.
 
     Call :meth:`start`, then :meth:`step` with frames ``[k*8, k*8 + 16)`` for k = 0, 1, ...
-    (the last chunk may be shorter, more than 8 frames). Each step returns the whole history.
+    (the last chunk may be shorter, more than 8 frames). Each step returns its chunk's frames
+    (``first_frame`` = the chunk's first frame); the first 8 are final, all on the last step.
     """
 
     model: CoTracker3Online
@@ -217,9 +220,11 @@ class OnlinePredictor(_Predictor):
             raise RuntimeError("call start() first")
         H, W = video_hw
         device = self.queries.device
+        first = self.next_frame
         with _autocast(device, self.amp_dtype):
             tracks, vis, conf = self.model(video, self.queries, iters=PREDICTOR_ITERS)
         n = self.n_user
         tracks, vis, conf = (x[:, :, :n].to(self.dtype) for x in (tracks, vis, conf))
         visible = vis * conf > ONLINE_VIS_THRESHOLD
-        return Prediction(tracks * scale_xy(self.interp_shape, (H, W), tracks), visible, vis, conf)
+        tracks = tracks * scale_xy(self.interp_shape, (H, W), tracks)
+        return Prediction(tracks, visible, vis, conf, first)
