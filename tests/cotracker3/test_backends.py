@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import copy
+import logging
 
 import numpy as np
 import pytest
 import torch
 
+from tracking.cotracker3 import predictor
 from tracking.cotracker3.backends import (
     CoTrackerOnlineTracker,
     CoTrackerStereoMatcher,
@@ -166,24 +168,57 @@ def test_online_predictor_needs_start(small_online) -> None:
         OnlinePredictor(small_online).step(torch.zeros(1, 16, 3, 32, 48))
 
 
-def test_autocast_path_runs() -> None:
-    """bf16 autocast runs end to end on CPU, returns float32, and really computes in bf16."""
+def test_autocast_path_runs(monkeypatch) -> None:
+    """bf16 autocast (on a CPU with bf16 instructions) runs end to end, returns float32 and
+    really computes in bf16; on one without, the predictor runs float32."""
     torch.manual_seed(0)
     model = CoTracker3Offline(model_resolution=SMALL, num_virtual_tracks=FEW).eval()
     video = torch.from_numpy(np.stack(_frames(2))).permute(0, 3, 1, 2).float()[None]
     queries = torch.tensor([[[0.0, 20.0, 15.0]]])
-    pred = OfflinePredictor(model, amp_dtype=torch.bfloat16)(video, queries)
     exact = OfflinePredictor(model)(video, queries)
+    monkeypatch.setattr(predictor, "cpu_has_bf16", lambda: False)
+    plain = OfflinePredictor(model, amp_dtype=torch.bfloat16)(video, queries)
+    assert torch.equal(plain.tracks, exact.tracks)  # no (emulated, slow) bf16 here
+    monkeypatch.setattr(predictor, "cpu_has_bf16", lambda: True)
+    pred = OfflinePredictor(model, amp_dtype=torch.bfloat16)(video, queries)
     assert pred.tracks.dtype == torch.float32 and torch.isfinite(pred.tracks).all()
     assert not torch.equal(pred.tracks, exact.tracks)  # a bf16 run is not the float32 run
 
 
-def test_amp_choice_per_device() -> None:
-    """bf16 autocast is honoured on CPU and CUDA; fp16 only on CUDA; anything else refused."""
+def test_amp_choice_per_device(monkeypatch, caplog) -> None:
+    """Autocast on CUDA; on CPU bf16 only where the CPU has bf16 instructions (a warning
+    says when it is ignored); anything else refused."""
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
     assert autocast_dtype(None, cpu) is None
+    assert autocast_dtype("fp16", cuda) is torch.float16
+    assert autocast_dtype("bf16", cuda) is torch.bfloat16
+    monkeypatch.setattr(predictor, "cpu_has_bf16", lambda: False)
+    with caplog.at_level(logging.WARNING, logger="tracking.cotracker3.backends"):
+        assert autocast_dtype("bf16", cpu) is None
+        assert autocast_dtype("fp16", cpu) is None
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warned) == 2 and all("ignored on cpu" in m and "float32" in m for m in warned)
+    assert not any("faster" in r.getMessage() for r in caplog.records)
+    monkeypatch.setattr(predictor, "cpu_has_bf16", lambda: True)
     assert autocast_dtype("bf16", cpu) is torch.bfloat16
     assert autocast_dtype("fp16", cpu) is None
-    assert autocast_dtype("fp16", cuda) is torch.float16
     with pytest.raises(ValueError, match="amp must be one of"):
         autocast_dtype("int8", cpu)
+
+
+def test_cpu_bf16_detection(monkeypatch) -> None:
+    """Native bf16 is read from torch's CPU checks, else from the cpuinfo flags."""
+    predictor.cpu_has_bf16.cache_clear()
+    try:
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False, raising=False)
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False, raising=False)
+        flags = {"plain": "flags\t: fpu avx2 avx512f\n", "bf16": "flags\t: avx2 avx512_bf16\n"}
+        for name, text in flags.items():
+            monkeypatch.setattr(predictor.Path, "read_text", lambda self, t=text: t)
+            predictor.cpu_has_bf16.cache_clear()
+            assert predictor.cpu_has_bf16() is (name == "bf16")
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True, raising=False)
+        predictor.cpu_has_bf16.cache_clear()
+        assert predictor.cpu_has_bf16()
+    finally:
+        predictor.cpu_has_bf16.cache_clear()

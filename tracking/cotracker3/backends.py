@@ -22,6 +22,7 @@ from tracking.cotracker3.predictor import (
     OnlinePredictor,
     Prediction,
     resize_video,
+    usable_amp_dtype,
 )
 from tracking.cotracker3.weights import load_model
 from tracking.interfaces import StereoResult, TrackResult, check_pair, check_points
@@ -40,16 +41,32 @@ def resolve_device(device: str) -> torch.device:
 
 
 def autocast_dtype(amp: str | None, device: torch.device) -> torch.dtype | None:
-    """Autocast dtype for 'bf16' (CUDA or CPU) / 'fp16' (CUDA only; on CPU it stays float32)."""
+    """Autocast dtype for ``amp``: 'fp16' and 'bf16' on CUDA; on CPU 'bf16' only where the CPU
+    has bf16 instructions (AVX512-BF16, AMX), without which it is emulated, far slower than
+    float32. Elsewhere None (float32), with a warning."""
     if amp is None:
         return None
     if amp not in AMP_DTYPES:
         raise ValueError(f"amp must be one of {sorted(AMP_DTYPES)} or None, got {amp!r}")
-    if device.type != "cuda" and amp != "bf16":
-        log.info("autocast %s ignored on %s; running float32", amp, device)
+    dtype = usable_amp_dtype(device, AMP_DTYPES[amp])
+    if dtype is None:
+        log.warning(
+            "amp=%s ignored on %s: autocast runs on CUDA, and bf16 also on CPUs with bf16 "
+            "instructions (AVX512-BF16 or AMX), which this one lacks; running float32",
+            amp,
+            device,
+        )
         return None
-    log.info("CoTracker3 under %s autocast on %s: faster, not equal to float32", amp, device)
-    return AMP_DTYPES[amp]
+    if device.type == "cuda":
+        log.info("CoTracker3 under %s autocast on %s: faster, not equal to float32", amp, device)
+    else:
+        log.info(
+            "CoTracker3 under %s autocast on %s (the CPU has bf16 instructions): not equal to "
+            "float32, and not always faster: compare with amp off",
+            amp,
+            device,
+        )
+    return dtype
 
 
 def frame_to_tensor(frame: np.ndarray) -> Tensor:

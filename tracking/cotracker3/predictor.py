@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import contextlib
+import functools
+import logging
+import re
+from pathlib import Path
 from typing import NamedTuple
 
 import torch
@@ -12,6 +16,8 @@ from torch import Tensor
 from tracking.cotracker3.model import CoTracker3Base
 from tracking.cotracker3.offline import CoTracker3Offline
 from tracking.cotracker3.online import CoTracker3Online
+
+log = logging.getLogger(__name__)
 
 SUPPORT_GRID_SIZE = 6
 OFFLINE_VIS_THRESHOLD = 0.9  # on vis
@@ -59,7 +65,33 @@ def _with_frame(xy: Tensor, frame: float) -> Tensor:
     return torch.cat([torch.full_like(xy[..., :1], frame), xy], dim=-1)
 
 
+@functools.cache
+def cpu_has_bf16() -> bool:
+    """Whether this CPU does bfloat16 arithmetic natively (AVX512-BF16 or AMX); without it
+    CPU bf16 autocast is emulated and far slower than float32."""
+    for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"):
+        check = getattr(torch.cpu, name, None)
+        if check is not None and check():
+            return True
+    try:
+        cpuinfo = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return re.search(r"\b(avx512_bf16|amx_bf16)\b", cpuinfo) is not None
+
+
+def usable_amp_dtype(device: torch.device, dtype: torch.dtype | None) -> torch.dtype | None:
+    """``dtype`` where autocast to it is worth running on ``device``, else None (float32):
+    any on CUDA; on CPU bfloat16 only where the CPU has bf16 instructions."""
+    if dtype is None or device.type == "cuda":
+        return dtype
+    if device.type == "cpu" and dtype == torch.bfloat16 and cpu_has_bf16():
+        return dtype
+    return None
+
+
 def _autocast(device: torch.device, dtype: torch.dtype | None) -> contextlib.AbstractContextManager:
+    dtype = usable_amp_dtype(device, dtype)
     if dtype is None:
         return contextlib.nullcontext()
     return torch.autocast(device_type=device.type, dtype=dtype)
@@ -72,6 +104,13 @@ class _Predictor:
         self.model = model.eval()
         self.interp_shape = model.model_resolution
         self.amp_dtype = amp_dtype
+        if amp_dtype is not None and usable_amp_dtype(self.device, amp_dtype) is None:
+            log.warning(
+                "%s autocast not used on %s (CUDA only; bfloat16 also on CPUs with bf16 "
+                "instructions): running float32",
+                amp_dtype,
+                self.device,
+            )
 
     @property
     def dtype(self) -> torch.dtype:
