@@ -82,6 +82,26 @@ def test_failed_first_download_is_not_recorded(source: Path, tmp_path: Path) -> 
     assert [(r.kind, r.recorded) for r in results] == [("online", True)]
 
 
+def test_unreadable_file_names_torch_reason(tmp_path: Path) -> None:
+    """The refusal carries the first line of what torch.load reported, not only its type."""
+    torch.save({"w": torch.zeros(256)}, tmp_path / "whole.pth")
+    whole = (tmp_path / "whole.pth").read_bytes()
+    (tmp_path / "truncated.pth").write_bytes(whole[: len(whole) // 2])
+    (tmp_path / "page.pth").write_bytes(b"<html>503 Service Unavailable</html>")
+    torch.save({"net": torch.nn.Linear(2, 2)}, tmp_path / "pickled_module.pth")
+    reasons = {
+        "page.pth": "UnpicklingError: Unsupported operand",
+        "truncated.pth": "failed reading zip archive",
+        "pickled_module.pth": "Unsupported global: GLOBAL torch.nn.modules.linear.Linear",
+    }
+    for name, reason in reasons.items():
+        with pytest.raises(weights.WeightsError, match="cannot be read") as refused:
+            weights.read_state_dict(tmp_path / name)
+        message = str(refused.value)
+        assert reason in message, message
+        assert len(message) < 400 and "\n" not in message and "weights_only" not in message
+
+
 def test_download_of_the_wrong_kind_is_refused(source: Path, tmp_path: Path) -> None:
     with pytest.raises(weights.WeightsError, match="holds the online model"):
         weights.download_weights(tmp_path, ("offline",), urls={"offline": source.as_uri()})

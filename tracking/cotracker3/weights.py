@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import re
 import urllib.request
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -109,8 +110,9 @@ def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     except Exception as err:  # torch raises many kinds on corrupt files
         log.debug("%s: torch.load failed: %s", path, err)  # torch's text can run to a page
         raise WeightsError(
-            f"{path}: cannot be read as a torch checkpoint ({type(err).__name__}; a partial "
-            "download or a page saved in its place?)"
+            f"{path}: cannot be read as a torch checkpoint ({type(err).__name__}: "
+            f"{_load_error_line(err)}; a partial download, a page saved in its place, or not "
+            "a plain state_dict?)"
         ) from err
     if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
         state = state["model"]
@@ -122,6 +124,19 @@ def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     if state and all(k.startswith(DDP_PREFIX) for k in state):
         state = {k[len(DDP_PREFIX) :]: v for k, v in state.items()}
     return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
+
+
+def _load_error_line(err: BaseException, max_chars: int = 160) -> str:
+    """The informative part of a torch.load error: its first sentence, or, for a refused
+    weights-only unpickling, the unpickler's own reason (torch's text around it is advice)."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(err))
+    marker = "WeightsUnpickler error:"
+    if marker in text:
+        text = text.split(marker, 1)[1]
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    first = lines[0] if lines else "no message"
+    sentence = first.split(". ", 1)[0].rstrip(".")
+    return sentence if len(sentence) <= max_chars else sentence[: max_chars - 3] + "..."
 
 
 def _listing(what: str, names: list[str], first: int = 5) -> str:
