@@ -102,6 +102,29 @@ def test_unreadable_file_names_torch_reason(tmp_path: Path) -> None:
         assert len(message) < 400 and "\n" not in message and "weights_only" not in message
 
 
+def test_forced_download_that_fails_keeps_the_good_file(source: Path, tmp_path: Path) -> None:
+    """--force verifies the new download before it replaces the file already there."""
+    weights.download_weights(tmp_path, ("online",), urls={"online": source.as_uri()})
+    dest = tmp_path / "scaled_online.pth"
+    good = dest.read_bytes()
+    page = tmp_path / "page.html"
+    page.write_bytes(b"<html>503 Service Unavailable</html>")
+    with pytest.raises(
+        weights.WeightsError,
+        match=r"scaled_online\.pth\.part: download size/sha256.*differ.*left as it was",
+    ):
+        weights.download_weights(tmp_path, ("online",), force=True, urls={"online": page.as_uri()})
+    assert dest.read_bytes() == good
+    assert not (tmp_path / "scaled_online.pth.part").exists()
+    assert weights.check_weights(dest).recorded
+    # A forced download that verifies replaces the file and is checked against the record.
+    results = weights.download_weights(
+        tmp_path, ("online",), force=True, urls={"online": source.as_uri()}
+    )
+    assert [(r.path, r.recorded) for r in results] == [(dest, True)]
+    assert dest.read_bytes() == good and not (tmp_path / "scaled_online.pth.part").exists()
+
+
 def test_download_of_the_wrong_kind_is_refused(source: Path, tmp_path: Path) -> None:
     with pytest.raises(weights.WeightsError, match="holds the online model"):
         weights.download_weights(tmp_path, ("offline",), urls={"offline": source.as_uri()})

@@ -221,20 +221,30 @@ def load_model(
 def check_weights(path: Path) -> WeightsCheck:
     """Verify one file: size + sha256 against the manifest beside it (if recorded), strict load."""
     path = Path(path).expanduser()
+    return _check_as(path, path.name)
+
+
+def _check_as(path: Path, name: str) -> WeightsCheck:
+    """Verify ``path`` as the file called ``name`` in its folder (its record, its kind)."""
     if not path.is_file():
         raise _missing(path, kind_of(path))
     size = path.stat().st_size
     digest = sha256_of(path)
-    record = _read_manifest(path.parent).get(path.name)
+    record = _read_manifest(path.parent).get(name)
     if record is not None and (record.get("size") != size or record.get("sha256") != digest):
+        found = f"size/sha256 {size}/{digest[:12]}... differ from the recorded "
+        found += f"{record.get('size')}/{str(record.get('sha256'))[:12]}..."
+        if name != path.name:  # a download not yet in place
+            raise WeightsError(
+                f"{path}: download {found} of {name}; it was discarded and {name} left as it was"
+            )
         raise WeightsError(
-            f"{path}: size/sha256 {size}/{digest[:12]}... differ from the recorded "
-            f"{record.get('size')}/{str(record.get('sha256'))[:12]}...; the file is damaged or "
-            "replaced; delete it and " + HOW_TO_GET.format(url=URLS.get(kind_of(path) or "online"))
+            f"{path}: {found}; the file is damaged or replaced; delete it and "
+            + HOW_TO_GET.format(url=URLS.get(kind_of(path) or "online"))
         )
     state = read_state_dict(path)
     kind = _kind_from_state(path, state)
-    named = kind_of(path)
+    named = kind_of(Path(name))
     if named is not None and named != kind:
         raise WeightsError(
             f"{path}: named as the {named} checkpoint but holds the {kind} model's weights "
@@ -252,9 +262,10 @@ def download_weights(
 ) -> list[WeightsCheck]:
     """Fetch the official checkpoints into ``directory``, record and verify them.
 
-    A file already present is kept (and verified) unless ``force``. A file is recorded in the
-    manifest (size, sha256) only once it loads strictly as the expected kind; a fresh download
-    that does not is deleted. Later downloads must match the record.
+    A file already present is kept (and verified) unless ``force``. A download is verified
+    before it replaces anything: one that fails is deleted and the file already there, if
+    any, is left as it was. A file is recorded in the manifest (size, sha256) only once it
+    loads strictly as the expected kind. Later downloads must match the record.
     """
     directory = Path(directory).expanduser() if directory is not None else default_dir()
     directory.mkdir(parents=True, exist_ok=True)
@@ -264,18 +275,20 @@ def download_weights(
     for kind in kinds:
         dest = directory / FILENAMES[kind]
         fetched = force or not dest.is_file()
-        if fetched:
-            _fetch(urls[kind], dest)
+        path = _fetch(urls[kind], dest) if fetched else dest
         try:
-            check = check_weights(dest)
+            check = _check_as(path, dest.name)
             if check.kind != kind:
                 raise WeightsError(
-                    f"{dest}: holds the {check.kind} model, not the {kind} one ({urls[kind]})"
+                    f"{path}: holds the {check.kind} model, not the {kind} one ({urls[kind]})"
                 )
         except WeightsError:
             if fetched:
-                dest.unlink(missing_ok=True)
+                path.unlink(missing_ok=True)
             raise
+        if fetched:
+            path.replace(dest)
+            check = replace(check, path=dest)
         if not check.recorded:
             manifest[dest.name] = {"size": check.size, "sha256": check.sha256, "url": urls[kind]}
             _write_manifest(directory, manifest)
@@ -285,8 +298,9 @@ def download_weights(
     return results
 
 
-def _fetch(url: str, dest: Path) -> None:
-    """Download to a temporary file beside ``dest`` and move it into place when complete."""
+def _fetch(url: str, dest: Path) -> Path:
+    """Download to a temporary file beside ``dest`` (returned; the caller moves it into place
+    once it has been verified)."""
     tmp = dest.with_suffix(dest.suffix + ".part")
     log.info("downloading %s -> %s", url, dest)
     try:
@@ -296,4 +310,4 @@ def _fetch(url: str, dest: Path) -> None:
     except OSError as err:
         tmp.unlink(missing_ok=True)
         raise WeightsError(f"download of {url} failed: {err}") from err
-    tmp.replace(dest)
+    return tmp
