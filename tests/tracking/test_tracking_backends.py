@@ -80,17 +80,22 @@ def test_auto_finds_the_checkpoints_where_weights_download_puts_them(
 @pytest.mark.skipif(
     not FIXTURES.exists(), reason="../shared/fixtures/cotracker3 is not beside the checkout"
 )
-def test_configured_autocast_reaches_both_models() -> None:
+def test_configured_autocast_reaches_both_models(monkeypatch: pytest.MonkeyPatch) -> None:
+    # CPU bf16 autocast is honoured only where the CPU has bf16 instructions
     torch = pytest.importorskip("torch")
-    chosen = build_backends(
-        "cotracker3",
-        FIXTURES / "online_state_fp16.pt",
-        FIXTURES / "offline_state_fp16.pt",
-        "cpu",
-        amp="bf16",
-    )
-    assert chosen.tracker.predictor.amp_dtype is torch.bfloat16
-    assert chosen.matcher.predictor.amp_dtype is torch.bfloat16
+    for native_bf16, expected in ((True, torch.bfloat16), (False, None)):
+        monkeypatch.setattr(
+            "tracking.cotracker3.predictor.cpu_has_bf16", lambda native=native_bf16: native
+        )
+        chosen = build_backends(
+            "cotracker3",
+            FIXTURES / "online_state_fp16.pt",
+            FIXTURES / "offline_state_fp16.pt",
+            "cpu",
+            amp="bf16",
+        )
+        assert chosen.tracker.predictor.amp_dtype is expected
+        assert chosen.matcher.predictor.amp_dtype is expected
 
 
 def test_the_built_pair_names_its_backend() -> None:
