@@ -116,7 +116,8 @@ def build_backends(
 ) -> Backends:
     """Both 2D trackers for backend `name`; "auto" resolves to cotracker3 or classical here."""
     check_backend(name)
-    if name == "auto":
+    auto = name == "auto"
+    if auto:
         # where the cotracker3 backend loads them from (`stereotap weights download` puts them
         # in the default location)
         online_weights = checkpoint_path("online", online_weights)
@@ -137,10 +138,19 @@ def build_backends(
         reason = f"{name}: as configured"
     if name == "classical":
         return Backends(name, reason, LKTracker(), EpipolarMatcher())
-    tracker = _cotracker(
-        "make_point_tracker", {"weights": online_weights, "device": device, "amp": amp}
-    )
-    matcher = _cotracker(
-        "make_stereo_matcher", {"weights": offline_weights, "device": device, "amp": amp}
-    )
+    try:
+        tracker = _cotracker(
+            "make_point_tracker", {"weights": online_weights, "device": device, "amp": amp}
+        )
+        matcher = _cotracker(
+            "make_stereo_matcher", {"weights": offline_weights, "device": device, "amp": amp}
+        )
+    except BackendUnavailableError as err:
+        if not auto:
+            raise
+        # as make_point_tracker("auto"): an absent dependency goes classical, a damaged
+        # checkpoint is raised
+        _auto_fallback(err, "tracker and matcher")
+        reason = f"auto: classical, both checkpoints found but CoTracker3 cannot run: {err}"
+        return Backends("classical", reason, LKTracker(), EpipolarMatcher())
     return Backends(name, reason, tracker, matcher)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
@@ -47,6 +48,24 @@ def test_auto_goes_classical_without_a_checkpoint_but_not_past_a_damaged_one(
     damaged.write_bytes(b"<html>not a checkpoint</html>")
     with pytest.raises(BackendUnavailableError, match=r"scaled_offline\.pth"):
         make_stereo_matcher("auto", weights=damaged, device="cpu")
+
+
+def test_auto_with_both_checkpoints_but_no_torch_is_classical(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """As make_point_tracker("auto"): CoTracker3 not importable here goes classical, says why."""
+    monkeypatch.setitem(sys.modules, "tracking.cotracker3.backends", None)  # import fails
+    online, offline = tmp_path / "scaled_online.pth", tmp_path / "scaled_offline.pth"
+    online.write_bytes(b"x")
+    offline.write_bytes(b"x")
+    chosen = build_backends("auto", online, offline, "cpu")
+    assert chosen.name == "classical"
+    assert chosen.reason.startswith("auto: classical, both checkpoints found but CoTracker3")
+    assert "not available" in chosen.reason
+    assert isinstance(chosen.tracker, LKTracker) and isinstance(chosen.matcher, EpipolarMatcher)
+    assert isinstance(make_point_tracker("auto", weights=online), LKTracker)
+    with pytest.raises(BackendUnavailableError, match="not available"):
+        build_backends("cotracker3", online, offline, "cpu")
 
 
 @pytest.mark.skipif(
