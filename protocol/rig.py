@@ -222,7 +222,8 @@ class TrackingConfig(StrictModel):
     device: Literal["cpu", "cuda", "auto"] = "auto"
     amp: Literal["bf16", "fp16"] | None = Field(
         default=None,
-        description="CoTracker3 autocast: faster, not equal to float32 (bf16 also on CPU)",
+        description="CoTracker3 autocast on CUDA, not equal to float32; on CPU bf16 only where the "
+        "CPU has bf16 instructions (AVX512-BF16, AMX), else ignored with a warning",
     )
 
 
