@@ -214,6 +214,7 @@ def test_a_copy_another_live_process_is_retracking_is_refused(tmp_path, monkeypa
         with pytest.raises(ConfigError, match=f"being re-tracked now by process {other.pid}"):
             retrack(run, "fake", out / "r0", _one_per_frame)
         monkeypatch.setattr(recording_cli, "retrack", partial(retrack, make_tracker=_one_per_frame))
+        monkeypatch.setattr(recording_cli, "require_backend", lambda name, *_: name)  # "fake"
         resume = ["replay", str(run), "--out", str(out), "--backend", "fake", "--resume"]
         resumed = CliRunner().invoke(app, resume)
         assert resumed.exit_code != 0

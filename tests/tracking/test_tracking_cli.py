@@ -190,7 +190,7 @@ def test_bad_input_exits_non_zero_with_one_line(tmp_path: Path) -> None:
     assert "no points" in _one_line_error(
         _invoke("stereo-match", a, a, "--points", str(empty), "--out", out)
     )
-    assert "differ in size" in _one_line_error(
+    assert "is 150x100 but" in _one_line_error(
         _invoke("stereo-match", a, small, "--points", str(good), "--out", out)
     )
     assert "not found" in _one_line_error(
