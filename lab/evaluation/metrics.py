@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from lab.evaluation.align import AlignedPaths, align
+from lab.evaluation.align import AlignedPaths, align, motion_window
 from lab.evaluation.run import RunData, RunMeta
 from protocol.calibration import CameraToRobot
 
@@ -33,7 +33,7 @@ class RunMetrics:
     n_valid: int
     duration_s: float
     video_latency_s: float
-    robot_speed_mm_s: float  # the robot's mean speed over the compared frames (a Z run reverses)
+    robot_speed_mm_s: float  # the robot's mean speed over its motion, from its log (Z reverses)
 
     def as_row(self) -> dict[str, float | int]:
         """The metrics as a flat mapping for results.csv."""
@@ -55,17 +55,32 @@ def errors_mm(paths: AlignedPaths, axes: tuple[int, ...]) -> np.ndarray:
     return np.linalg.norm((paths.tracked_mm - paths.truth_mm)[:, list(axes)], axis=1)
 
 
+def robot_speed_mm_s(run: RunData) -> float:
+    """The robot's mean speed over its motion (`motion_window`), from its own log: the length
+    of the logged path over the time it took (0 where it did not move)."""
+    t0, t1 = motion_window(run)
+    inside = (run.truth_t_s >= t0) & (run.truth_t_s <= t1)
+    p = run.truth_position_mm[inside]
+    if t1 <= t0 or len(p) < 2:
+        return 0.0
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) / (t1 - t0)
+
+
 def compute_metrics(
-    paths: AlignedPaths, axes: tuple[int, ...], video_latency_s: float
+    paths: AlignedPaths,
+    axes: tuple[int, ...],
+    video_latency_s: float,
+    robot_speed_mm_s: float = float("nan"),
 ) -> RunMetrics:
-    """Summarise aligned paths; NaN errors when fewer than two frames could be compared."""
+    """Summarise aligned paths; NaN errors when fewer than two frames could be compared.
+    `robot_speed_mm_s` is recorded as given (see `robot_speed_mm_s()`)."""
     e = errors_mm(paths, axes)
     nan = float("nan")
     if e.size < 2:
         per_axis = (nan, nan, nan)
         stats = (nan, nan, nan, nan, nan)
         within = (nan, nan, nan)
-        duration = speed = 0.0
+        duration = 0.0
     else:
         ex, ey, ez = (float(v) for v in np.abs(paths.tracked_mm - paths.truth_mm).mean(axis=0))
         per_axis = (ex, ey, ez)
@@ -79,8 +94,6 @@ def compute_metrics(
         w1, w2, w4 = (float(np.mean(e <= th)) for th in THRESHOLDS_MM)
         within = (w1, w2, w4)
         duration = float(paths.t_s[-1] - paths.t_s[0])
-        travelled_mm = float(np.linalg.norm(np.diff(paths.truth_mm, axis=0), axis=1).sum())
-        speed = travelled_mm / duration if duration > 0 else 0.0
     return RunMetrics(
         *stats,
         *per_axis,
@@ -89,7 +102,7 @@ def compute_metrics(
         paths.n_valid,
         duration,
         video_latency_s,
-        speed,
+        robot_speed_mm_s,
     )
 
 
@@ -101,7 +114,8 @@ def evaluate_run(
     paths = align(run, cam_to_robot, video_latency_s)
     if run.meta.R_robot_cam is not None:
         paths = paths.in_camera_axes(np.asarray(run.meta.R_robot_cam))
-    return compute_metrics(paths, run.meta.axes, video_latency_s), paths
+    metrics = compute_metrics(paths, run.meta.axes, video_latency_s, robot_speed_mm_s(run))
+    return metrics, paths
 
 
 @dataclass(frozen=True)

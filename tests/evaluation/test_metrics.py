@@ -200,8 +200,9 @@ def motion_window_start(t_truth: np.ndarray, p: np.ndarray) -> float:
     return float(t_truth[int(np.argmax(moved)) - 1])
 
 
-def test_the_robots_mean_speed_over_the_compared_frames_is_reported() -> None:
-    """A Z run reverses at every stroke: below its nominal (cruise) speed on average."""
+def test_the_robots_mean_speed_over_its_motion_is_reported() -> None:
+    """A Z run reverses at every stroke: below its nominal (cruise) speed on average. From the
+    robot's log, not the compared frames (chords across lost frames cut the path short)."""
     t_truth = np.arange(0, 6, 1 / 250)
     z = 10.0 * np.abs(((t_truth * 4.0) % 4.0) - 2.0)  # 40 mm/s strokes, instant reversals
     robot_pos = np.column_stack([np.full_like(z, 400.0), np.zeros_like(z), z + 300.0])
@@ -209,7 +210,9 @@ def test_the_robots_mean_speed_over_the_compared_frames_is_reported() -> None:
     seen = np.stack([np.interp(t_track, t_truth, robot_pos[:, k]) for k in range(3)], axis=1)
     cam = (seen - CAL.matrix[:, 3]) @ R
     meta = RunMeta("r", "tissue", "z", 40.0, "r0", 9, "classical")  # type: ignore[arg-type]
-    run = RunData(meta, t_track, cam, np.ones(len(t_track), bool), t_truth, robot_pos)
+    lost = np.arange(len(t_track)) % 7 != 0  # six frames in seven without a position
+    run = RunData(meta, t_track, cam, ~lost, t_truth, robot_pos)
     metrics, _ = evaluate_run(run, CAL)
-    assert metrics.robot_speed_mm_s == pytest.approx(40.0, rel=0.03)
+    assert metrics.n_valid < metrics.n_frames / 2
+    assert metrics.robot_speed_mm_s == pytest.approx(40.0, rel=0.01)
     assert "robot_speed_mm_s" in metrics.as_row()
