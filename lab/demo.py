@@ -12,10 +12,11 @@ from lab.experiment import check_backends, run_plan
 from lab.led_check import measure_led_latency
 from lab.progress import Progress
 from lab.rig import open_rig
-from lab.session import calibrate_rig, evaluate_session, require_backend
+from lab.session import calibrate_rig, evaluate_session
 from protocol.io import atomic_write_text, save_model
 from protocol.plan import DensitySweep, ExperimentPlan
 from protocol.rig import RigConfig
+from tracking.backends import require_backend
 
 log = logging.getLogger(__name__)
 

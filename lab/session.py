@@ -6,7 +6,6 @@ strings the steps together the way `stereotap calibrate`, `run` and `demo` use t
 
 from __future__ import annotations
 
-import importlib
 import logging
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -26,42 +25,10 @@ from protocol.calibration import CameraToRobot
 from protocol.errors import ConfigError
 from protocol.pose import Pose
 from protocol.poses import PoseSet, PoseSetSpec, make_pose_set
-from protocol.rig import SafetyLimits, TrackingConfig
-from tracking.backends import BackendUnavailableError, check_backend
-from tracking.checkpoints import checkpoint_path
+from protocol.rig import SafetyLimits
 
 log = logging.getLogger(__name__)
 JOURNAL = "observations.jsonl"  # the camera-to-robot routine's poses, as observed
-
-
-def require_backend(name: str, tracking: TrackingConfig | None = None) -> str:
-    """`name` if its trackers can be built here: a known backend and, for cotracker3, both
-    checkpoints present (the rig's `tracking` weights, else the default location) and the model
-    code importable. Checked before a rig opens or any output is made, without loading a model
-    (the run still builds it before any motion, which also finds a damaged checkpoint); "auto"
-    falls back to classical and needs nothing."""
-    check_backend(name)
-    if name != "cotracker3":
-        return name
-    configured = {
-        "online": tracking.online_weights if tracking else None,
-        "offline": tracking.offline_weights if tracking else None,
-    }
-    for kind in ("online", "offline"):
-        path = checkpoint_path(kind, configured[kind])
-        if not path.is_file():
-            what = "is a folder, not a weights file" if path.is_dir() else "not found"
-            raise BackendUnavailableError(
-                f"backend cotracker3: the {kind} CoTracker3 weights {what}: {path}; run "
-                f"`stereotap weights download` or set tracking.{kind}_weights in the rig file"
-            )
-    try:
-        importlib.import_module("tracking.cotracker3.backends")
-    except ImportError as err:
-        raise BackendUnavailableError(
-            f"backend cotracker3: the model code cannot load: {err}"
-        ) from err
-    return name
 
 
 def _board(rig: Rig) -> Board:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from protocol.errors import ConfigError
+from protocol.rig import TrackingConfig
 from tracking.checkpoints import checkpoint_path
 from tracking.classical import EpipolarMatcher, LKTracker
 from tracking.interfaces import PointTracker, StereoMatcher
@@ -56,6 +57,36 @@ def check_backend(name: str) -> str:
     """`name` if it is a known backend (a clear error before anything is built otherwise)."""
     if name not in BACKENDS:
         raise ConfigError(f"unknown tracking backend {name!r}; choose one of {', '.join(BACKENDS)}")
+    return name
+
+
+def require_backend(name: str, tracking: TrackingConfig | None = None) -> str:
+    """`name` if its trackers can be built here: a known backend and, for cotracker3, both
+    checkpoints present (the rig's `tracking` weights, else the default location) and the model
+    code importable. Checked before a rig opens or any output is made, without loading a model
+    (the run still builds it before any motion, which also finds a damaged checkpoint); "auto"
+    falls back to classical and needs nothing."""
+    check_backend(name)
+    if name != "cotracker3":
+        return name
+    configured = {
+        "online": tracking.online_weights if tracking else None,
+        "offline": tracking.offline_weights if tracking else None,
+    }
+    for kind in ("online", "offline"):
+        path = checkpoint_path(kind, configured[kind])
+        if not path.is_file():
+            what = "is a folder, not a weights file" if path.is_dir() else "not found"
+            raise BackendUnavailableError(
+                f"backend cotracker3: the {kind} CoTracker3 weights {what}: {path}; run "
+                f"`stereotap weights download` or set tracking.{kind}_weights in the rig file"
+            )
+    try:
+        importlib.import_module("tracking.cotracker3.backends")
+    except ImportError as err:
+        raise BackendUnavailableError(
+            f"backend cotracker3: the model code cannot load: {err}"
+        ) from err
     return name
 
 

@@ -28,7 +28,6 @@ from lab.session import (
     calibrate_stereo_rig,
     calibration_pose_set,
     evaluate_session,
-    require_backend,
     stereo_views_dir,
 )
 from protocol.calibration import CameraToRobot
@@ -36,7 +35,7 @@ from protocol.errors import ConfigError
 from protocol.io import load_model
 from protocol.plan import ExperimentPlan
 from protocol.rig import MOCK_KINDS, RigConfig, SyncConfig, load_rig
-from tracking.backends import check_backend
+from tracking.backends import check_backend, require_backend
 
 log = logging.getLogger(__name__)
 

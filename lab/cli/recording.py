@@ -16,8 +16,8 @@ from lab.evaluation.loader import find_camera_to_robot, find_run_dirs
 from lab.recording.format import MANIFEST
 from lab.recording.reader import RunReader
 from lab.recording.replay import retrack
-from lab.session import require_backend
 from protocol.errors import ConfigError
+from tracking.backends import require_backend
 
 CAMERA_TO_ROBOT = "camera_to_robot.json"
 
