@@ -12,7 +12,7 @@ import typer
 
 from lab.cli.bars import progress_bars
 from lab.cli.paths import creatable_dir
-from lab.evaluation.loader import find_camera_to_robot, find_run_dirs
+from lab.evaluation.loader import find_camera_to_robot, find_run_dirs, find_run_dirs_in
 from lab.recording.format import MANIFEST
 from lab.recording.reader import RunReader
 from lab.recording.replay import retrack
@@ -60,9 +60,7 @@ def _targets(
     unfinished ones done again)."""
     sources = find_run_dirs(runs)
     if not sources:
-        sessions = [
-            p / "runs" for p in runs if (p / "runs").is_dir() and find_run_dirs([p / "runs"])
-        ]
+        sessions = [p / "runs" for p in runs if find_run_dirs_in(p / "runs")]
         hint = f"; a session's runs are in {sessions[0]}" if sessions else ""
         raise ConfigError(f"{', '.join(map(str, runs))}: no run folder (manifest.json) found{hint}")
     resolved = {s.resolve() for s in sources}

@@ -45,28 +45,55 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
 
 def find_run_dirs(paths: list[Path]) -> list[Path]:
     """Each path that is a run folder, or the run folders directly inside it (each once, however
-    often it is named)."""
+    often it is named). Where some paths hold runs, one that holds none is refused rather than
+    left out of the evaluation unseen (a session folder named instead of its `runs/`)."""
     out: list[Path] = []
+    empty: list[Path] = []
     for p in paths:
         if (p / MANIFEST).exists():
             found = [p]
         elif p.is_dir():
-            found = sorted(d for d in p.iterdir() if (d / MANIFEST).exists())
+            found = find_run_dirs_in(p)
         else:
             raise ConfigError(f"{p}: not a run folder or a folder of runs")
+        if not found:
+            empty.append(p)
         seen = {d.resolve() for d in out}
         out.extend(d for d in found if d.resolve() not in seen)
+    if out and empty:
+        p = empty[0]
+        hint = f" (its runs are in {p / 'runs'})" if find_run_dirs_in(p / "runs") else ""
+        raise ConfigError(f"{p}: holds no run folder (manifest.json){hint}")
     return out
 
 
+def find_run_dirs_in(folder: Path) -> list[Path]:
+    """The run folders directly inside `folder` (none where it is not a folder)."""
+    if not folder.is_dir():
+        return []
+    return sorted(d for d in folder.iterdir() if (d / MANIFEST).exists())
+
+
 def find_camera_to_robot(paths: list[Path]) -> Path | None:
-    """The camera_to_robot.json in the first of `paths` (run folders or folders of runs), or in
-    its parent, that holds one."""
+    """The camera_to_robot.json beside `paths` (run folders or folders of runs): in each, or in
+    its parent. Refused where two of them differ: the runs of one session are not evaluated
+    through another's calibration."""
+    found: list[Path] = []
     for p in paths:
         for candidate in (p / "camera_to_robot.json", p.parent / "camera_to_robot.json"):
             if candidate.is_file():
-                return candidate
-    return None
+                found.append(candidate)
+                break
+    if not found:
+        return None
+    texts = {f: f.read_bytes() for f in found}
+    differ = [f for f in found if texts[f] != texts[found[0]]]
+    if differ:
+        raise ConfigError(
+            f"the runs lie beside different calibrations ({found[0]}, {differ[0]}); evaluate "
+            "each session apart, or pass --calibration"
+        )
+    return found[0]
 
 
 def _meta(manifest: dict[str, Any], run_dir: Path) -> RunMeta:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -11,6 +12,8 @@ from lab.evaluation.clock import device_times_on_host
 from protocol.plan import RunSpec
 from protocol.records import RobotSample, TrackSample
 from protocol.trajectory import STAGE_AXES, Rotation, Stage, as_rotation
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -74,7 +77,14 @@ class RunData:
     ) -> RunData:
         """Build from the live records: TrackSample.t_s is on the host clock, and so is each
         RobotSample's controller time once mapped onto it (lab.evaluation.clock)."""
-        robot = sorted(robot, key=lambda s: s.t_host_s)
+        finite = [s for s in robot if np.all(np.isfinite(s.pose.position_mm))]
+        if len(finite) < len(robot):  # one would turn every figure of the run into NaN
+            log.warning(
+                "run %s: %d robot samples without a finite position left out",
+                meta.run_id,
+                len(robot) - len(finite),
+            )
+        robot = sorted(finite, key=lambda s: s.t_host_s)
         truth_t_s = device_times_on_host(
             np.array([s.t_host_s for s in robot], dtype=float),
             np.array([s.t_robot_s for s in robot], dtype=float),
