@@ -77,7 +77,7 @@ def evaluate_loaded(
     `video_latency_s=None` estimates the latency from the runs' motion (0 s where none can)."""
     per_run = None
     if video_latency_s is None:
-        video_latency_s, per_run = session_latency_s(list(runs))
+        video_latency_s, per_run = session_latency_s(list(runs), include_incomplete)
     results, skipped = evaluate_runs(runs, cam_to_robot, video_latency_s, include_incomplete)
     return Evaluated(results, unreadable + skipped, video_latency_s, per_run)
 

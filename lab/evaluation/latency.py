@@ -17,20 +17,40 @@ MIN_VALID_FRAMES = 20
 MIN_SCORE = 0.5
 
 
-def session_latency_s(runs: list[RunData]) -> tuple[float, dict[str, float]]:
+def session_latency_s(
+    runs: list[RunData], include_incomplete: bool = False
+) -> tuple[float, dict[str, float]]:
     """The median over complete runs of each run's motion estimate, and the per-run estimates
-    (by run id; copies of one run, e.g. a session and its re-tracked copy, each count).
+    (by run id; copies of one run, e.g. a session and its re-tracked copy, each count);
+    with `include_incomplete` (incomplete runs evaluated too), over the incomplete ones where
+    no complete run gives an estimate.
 
     No camera-to-robot calibration is involved (the motion is fitted affinely), so the estimate
     cannot trade latency against calibration error. A run too short or too still to tell, or
     whose best lag is the edge of the scan, is left out (with a warning); 0.0 when no run gives
     an estimate.
     """
+    per_run = _estimates([r for r in runs if r.meta.complete])
+    incomplete = [r for r in runs if not r.meta.complete]
+    if not per_run and include_incomplete and incomplete:
+        per_run = _estimates(incomplete)
+        if per_run:
+            log.warning(
+                "no complete run gave a latency estimate: estimated from %d incomplete runs",
+                len(per_run),
+            )
+    if not per_run and runs:
+        log.warning("no run gave a latency estimate; 0 s applied")
+    lat = float(np.median(list(per_run.values()))) if per_run else 0.0
+    return lat, per_run
+
+
+def _estimates(runs: list[RunData]) -> dict[str, float]:
+    """Each run's motion estimate of the latency, by label (`_label`); runs that cannot tell
+    are left out with a warning."""
     per_run: dict[str, float] = {}
     for run in runs:
         ok = run.track_valid
-        if not run.meta.complete:
-            continue
         if ok.sum() < MIN_VALID_FRAMES:
             log.warning(
                 "run %s gives no latency estimate: %d frames tracked, %d needed",
@@ -62,10 +82,7 @@ def session_latency_s(runs: list[RunData]) -> tuple[float, dict[str, float]]:
             )  # fmt: skip
             continue
         per_run[_label(run, per_run)] = est.lag_s
-    if not per_run and runs:
-        log.warning("no run gave a latency estimate; 0 s applied")
-    lat = float(np.median(list(per_run.values()))) if per_run else 0.0
-    return lat, per_run
+    return per_run
 
 
 def _label(run: RunData, taken: dict[str, float]) -> str:

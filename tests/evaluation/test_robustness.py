@@ -216,3 +216,19 @@ def test_a_robot_log_with_a_nan_timestamp_is_refused() -> None:
     t[5] = np.nan
     with pytest.raises(ValueError, match="finite, increasing timestamps"):
         replace(run, truth_t_s=t)
+
+
+def test_evaluated_incomplete_runs_give_the_latency_where_no_complete_run_does(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """An interrupted session evaluated with --include-incomplete had 0 ms applied (1.16 mm of
+    error on a run 33 ms late): its incomplete runs were never asked."""
+    partial = _run(delay_s=0.033, complete=False)
+    assert session_latency_s([partial]) == (0.0, {})  # not evaluated: not asked
+    with caplog.at_level(logging.WARNING):
+        latency, per_run = session_latency_s([partial], include_incomplete=True)
+    assert latency == pytest.approx(0.033, abs=0.002) and len(per_run) == 1
+    assert "estimated from 1 incomplete runs" in caplog.text
+    complete = _run(delay_s=0.02, run_id="done")
+    latency, _ = session_latency_s([partial, complete], include_incomplete=True)
+    assert latency == pytest.approx(0.02, abs=0.002)  # complete runs first
