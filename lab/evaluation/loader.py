@@ -17,6 +17,7 @@ from lab.evaluation.run import RunData, RunMeta
 from protocol.errors import ConfigError
 from protocol.pose import Pose
 from protocol.records import RobotSample, TrackSample
+from protocol.trajectory import STAGE_AXES
 
 log = logging.getLogger(__name__)
 
@@ -106,12 +107,28 @@ def _meta(manifest: dict[str, Any], run_dir: Path) -> RunMeta:
         meta = RunMeta(**{k: v for k, v in data.items() if k in known})
     except TypeError as err:
         raise ConfigError(f"{run_dir / MANIFEST}: notes.run_meta: {err}") from None
+    problem = _meta_problem(meta)
+    if problem:  # caught here, the run is listed as unreadable; later it stopped the batch
+        raise ConfigError(f"{run_dir / MANIFEST}: notes.run_meta: {problem}")
     complete = manifest.get("status") == "complete" and meta.complete
     config = manifest.get("config")
     rig = config.get("rig") if isinstance(config, dict) else None
     recorded = {f.name: getattr(meta, f.name) for f in fields(RunMeta)}
     rig_kind = rig if isinstance(rig, str) else ""
     return RunMeta(**{**recorded, "complete": complete, "rig": rig_kind, "folder": str(run_dir)})
+
+
+def _meta_problem(meta: RunMeta) -> str | None:
+    """What in a run's metadata the evaluation could not use: an unknown stage, a velocity or a
+    point count that is not a number."""
+    if meta.stage not in STAGE_AXES:
+        return f"stage {meta.stage!r} is not one of {', '.join(STAGE_AXES)}"
+    number = (int, float)
+    if isinstance(meta.velocity_mm_s, bool) or not isinstance(meta.velocity_mm_s, number):
+        return f"velocity_mm_s {meta.velocity_mm_s!r} is not a number"
+    if isinstance(meta.n_points, bool) or not isinstance(meta.n_points, int):
+        return f"n_points {meta.n_points!r} is not a whole number"
+    return None
 
 
 def _robot_sample(d: dict[str, Any]) -> RobotSample:

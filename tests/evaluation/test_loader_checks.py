@@ -3,17 +3,20 @@ calibrations, a folder without runs among folders with runs, robot samples witho
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from lab.evaluation.batch import load_runs
 from lab.evaluation.loader import find_camera_to_robot, find_run_dirs
 from lab.evaluation.run import RunData, RunMeta
 from protocol.errors import ConfigError
 from protocol.pose import Pose
 from protocol.records import RobotSample, TrackSample
+from tests.evaluation.test_cli import _write_run
 
 
 def _session(root: Path, calibration: str | None) -> Path:
@@ -58,3 +61,22 @@ def test_robot_samples_without_a_finite_position_are_left_out(
         run = RunData.from_samples(meta, tracks, robot)
     assert len(run.truth_t_s) == len(t) - 1 and np.all(np.isfinite(run.truth_position_mm))
     assert "1 robot samples without a finite position left out" in caplog.text
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "reason"),
+    [("stage", "zz", "stage 'zz' is not one of"), ("velocity_mm_s", "fast", "is not a number")],
+)
+def test_a_run_with_unusable_metadata_is_listed_unreadable_and_the_others_evaluated(
+    tmp_path: Path, field: str, value: str, reason: str
+) -> None:
+    session = tmp_path / "session"
+    _write_run(session / "a", "a", "z", 10.0, 0.5, "complete")
+    _write_run(session / "b", "b", "z", 40.0, 1.5, "complete")
+    manifest = session / "b" / "manifest.json"
+    data = json.loads(manifest.read_text())
+    data["notes"]["run_meta"][field] = value
+    manifest.write_text(json.dumps(data))
+    runs, unreadable = load_runs([session])
+    assert [r.meta.run_id for r in runs] == ["a"]
+    assert len(unreadable) == 1 and reason in unreadable[0]
